@@ -1,0 +1,38 @@
+"""``vp3d perf``: per-module latency, medians on one core, baselines measured in the same run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from vp3d.errors import InputError
+from vp3d.jsonfile import write_text_atomic
+
+
+def _run(args: argparse.Namespace) -> int:
+    from vp3d.perf import BENCHMARKS, machine_info
+
+    names = list(BENCHMARKS) if not args.only else args.only.split(",")
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        raise InputError(f"unknown benchmark {unknown[0]!r} (known: {', '.join(BENCHMARKS)})",
+                         field="--only")
+    metrics: dict = {}
+    for name in names:
+        print(f"[perf] {name} ...", flush=True)
+        metrics.update(BENCHMARKS[name]())
+    width = max(len(k) for k in metrics)
+    for key, m in metrics.items():
+        print(f"  {key:<{width}}  {m['value']:>12}  {m['unit']}")
+    if args.json:
+        out = write_text_atomic(args.json, json.dumps(
+            {"metrics": metrics, "machine": machine_info()}, indent=1))
+        print(f"-> {out}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("perf", help="per-module latency and simulator speed")
+    p.add_argument("--json", help="also write {'metrics': ..., 'machine': ...} to this file")
+    p.add_argument("--only", help="comma-separated benchmark names")
+    p.set_defaults(run=_run)
