@@ -417,15 +417,25 @@ class VesselTree:
         Exact: every edge that could be closer than the nearest node's tube is examined (those
         with an end within ``d_nearest - r_nearest + r_max + longest edge`` of the point).
         """
+        return self._tube_query(xyz_mm)[0]
+
+    def containing_node(self, xyz_mm: ArrayLike) -> IntArray:
+        """For each point, the child node of the edge whose tube holds it deepest (most
+        negative clearance): the vessel a point is in, robust at ostia where a side branch's
+        first nodes lie inside its parent's lumen. (M,) node indices."""
+        return self._tube_query(xyz_mm)[1]
+
+    def _tube_query(self, xyz_mm: ArrayLike) -> tuple[FloatArray, IntArray]:
         q = np.asarray(xyz_mm, dtype=np.float64).reshape(-1, 3)
         ea, eb, longest = self._edge_geometry
         if len(ea) == 0:
-            return np.linalg.norm(q - self._points[0], axis=1) - self._radii[0]
+            return (np.linalg.norm(q - self._points[0], axis=1) - self._radii[0],
+                    np.zeros(len(q), np.int64))
         d1, n1 = self._kdtree.query(q)
         reach = d1 - self._radii[n1] + self._radii.max() + longest
-        # Edges indexed by both ends, so an edge is found if either end is in the ball.
-        by_node = self._edges_by_node
-        out = np.empty(len(q))
+        by_node = self._edges_by_node  # an edge is listed under both of its ends
+        clearance = np.empty(len(q))
+        node = np.empty(len(q), np.int64)
         for i, nodes in enumerate(self._kdtree.query_ball_point(q, reach)):
             edges = np.unique(np.concatenate([by_node[n] for n in nodes]))
             pa, pb = self._points[ea[edges]], self._points[eb[edges]]
@@ -433,9 +443,10 @@ class VesselTree:
             len2 = np.maximum((seg * seg).sum(-1), 1e-12)
             t = np.clip(((q[i] - pa) * seg).sum(-1) / len2, 0.0, 1.0)
             dist = np.linalg.norm(q[i] - (pa + t[:, None] * seg), axis=-1)
-            r = self._radii[ea[edges]] * (1 - t) + self._radii[eb[edges]] * t
-            out[i] = (dist - r).min()
-        return out
+            c = dist - (self._radii[ea[edges]] * (1 - t) + self._radii[eb[edges]] * t)
+            best = int(np.argmin(c))
+            clearance[i], node[i] = c[best], eb[edges[best]]
+        return clearance, node
 
     @cached_property
     def _edges_by_node(self) -> list[IntArray]:

@@ -10,20 +10,27 @@ from vp3d.jsonfile import write_text_atomic
 
 
 def _run(args: argparse.Namespace) -> int:
-    from vp3d.perf import BENCHMARKS, machine_info
+    from vp3d.cli.sim_bench import bench_sim
+    from vp3d.perf import BENCHMARKS as CORE
+    from vp3d.perf import machine_info
 
-    names = list(BENCHMARKS) if not args.only else args.only.split(",")
-    unknown = [n for n in names if n not in BENCHMARKS]
+    # The core benchmarks, then the simulator's (which only the composition root may import).
+    benchmarks = {**CORE, "sim": bench_sim}
+    names = list(benchmarks) if not args.only else args.only.split(",")
+    unknown = [n for n in names if n not in benchmarks]
     if unknown:
-        raise InputError(f"unknown benchmark {unknown[0]!r} (known: {', '.join(BENCHMARKS)})",
+        raise InputError(f"unknown benchmark {unknown[0]!r} (known: {', '.join(benchmarks)})",
                          field="--only")
     metrics: dict = {}
     for name in names:
         print(f"[perf] {name} ...", flush=True)
-        metrics.update(BENCHMARKS[name]())
+        metrics.update(benchmarks[name]())
     width = max(len(k) for k in metrics)
     for key, m in metrics.items():
-        print(f"  {key:<{width}}  {m['value']:>12}  {m['unit']}")
+        if m.get("error"):
+            print(f"  {key:<{width}}  {'error':>12}  {m['error']}")
+        else:
+            print(f"  {key:<{width}}  {m['value']:>12}  {m['unit']}")
     if args.json:
         out = write_text_atomic(args.json, json.dumps(
             {"metrics": metrics, "machine": machine_info()}, indent=1))
@@ -34,5 +41,6 @@ def _run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("perf", help="per-module latency and simulator speed")
     p.add_argument("--json", help="also write {'metrics': ..., 'machine': ...} to this file")
-    p.add_argument("--only", help="comma-separated benchmark names")
+    p.add_argument("--only", help="comma-separated benchmark names (planning, sim); the sim "
+                   "sizes come from VP3D_PERF_SIM_COMMANDS and VP3D_PERF_SIM_FRAMES")
     p.set_defaults(run=_run)

@@ -1,0 +1,285 @@
+"""The simulated world: a guidewire in a phantom, driven by robot commands, seen by a C-arm.
+
+``Simulator`` owns the physics (:mod:`vp3d.sim.physics`), the base track, vessel motion and the
+fluoroscopy renderer. Its ground truth (tip, wire, branch, contact force) is for the harness;
+the pilot only ever receives ``frame()`` through a backend.
+
+Coordinates: ``tip_mm`` and ``wire_mm`` are in the phantom's own (anatomy) frame, where targets
+live and success is judged; with vessel motion on, ``frame()`` shows anatomy and wire moved by
+``motion_transform()``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vp3d.geometry import Camera
+from vp3d.interfaces import BackendError, Frame
+from vp3d.phantoms import Phantom
+from vp3d.sim.fluoro import FluoroParams, FluoroRenderer, Rendered
+from vp3d.sim.params import MotionParams, PhysicsParams, WireParams
+from vp3d.sim.physics import WirePhysics
+from vp3d.sim.track import BaseTrack, quat_from_z
+
+__all__ = ["Simulator", "SimulationError", "CommandResult", "lumen_obj_path"]
+
+Vec = NDArray[np.float64]
+
+# The wire's base starts this far inside the access vessel, past the closed end of the mesh.
+START_DEPTH_MM = 6.0
+# How far the robot's grip may lead the wire's actual base before pushing stalls.
+MAX_LEAD_MM = 3.0
+# Every STEER_EVERY steps the base re-aims at the vessel holding joint STEER_LINK of the wire.
+STEER_EVERY = 8
+STEER_LINK = 4
+
+
+class SimulationError(BackendError):
+    """The physics failed (NaN, the wire left the lumen): the episode is a failure."""
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    """What one command did: steps taken, the largest wall contact force on one link (N), the
+    simulated time it took (s), and the insertion actually reached (mm; clamped at the limits)."""
+
+    steps: int
+    max_force_n: float
+    duration_s: float
+    insertion_mm: float
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("VP3D_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "vp3d")
+    path = Path(root)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def lumen_obj_path(phantom: Phantom) -> Path:
+    """The phantom's lumen as an OBJ file for PyBullet, cached by content."""
+    tree = phantom.tree
+    digest = hashlib.sha1()
+    for arr in (tree.points_mm, tree.parents, tree.radii_mm):
+        digest.update(np.ascontiguousarray(arr).tobytes())
+    if phantom.lumen_mesh is not None:
+        digest.update(np.ascontiguousarray(phantom.lumen_mesh.vertices).tobytes())
+        digest.update(np.ascontiguousarray(phantom.lumen_mesh.faces).tobytes())
+    path = _cache_dir() / f"lumen-{digest.hexdigest()[:16]}.obj"
+    if not path.exists():
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(phantom.lumen.export(file_type="obj"))
+        tmp.replace(path)
+    return path
+
+
+class Simulator:
+    """A guidewire in ``phantom``, seen in the view of ``task`` (or the first view).
+
+    ``seed`` draws the wire's initial roll, the motion phases and the imaging noise; one seed
+    gives identical trajectories on one machine. ``command`` validates its arguments (ValueError,
+    nothing moves) and raises :class:`SimulationError` if the physics fails.
+    """
+
+    def __init__(self, phantom: Phantom, task: int | None = None, seed: int = 0, *,
+                 wire: WireParams = WireParams(), physics: PhysicsParams = PhysicsParams(),
+                 motion: MotionParams = MotionParams(), fluoro: FluoroParams = FluoroParams()):
+        self.phantom, self.wire_params, self.physics_params = phantom, wire, physics
+        self.motion, self.fluoro_params = motion, fluoro
+        self.task = None if task is None else phantom.task(task)
+        view = self.task.view if self.task else next(iter(phantom.views), None)
+        if view is None:
+            raise ValueError(f"phantom {phantom.name} has no C-arm view")
+        self.view = view
+        self.camera: Camera = phantom.camera(view)
+        self._renderer: FluoroRenderer | None = None
+        chain, direction = self._initial_chain()
+        self._start_position, self._start_direction = chain[0], direction
+        self._physics = WirePhysics(lumen_obj_path(phantom), wire, physics, chain,
+                                    quat_from_z(direction))
+        self._initial_state = self._physics.save()
+        self._max_insertion_mm = wire.length_mm - wire.dynamic_length_mm
+        self.reset(seed)
+
+    def _initial_chain(self) -> tuple[Vec, Vec]:
+        """Joint positions along the access vessel's centerline, from START_DEPTH_MM on."""
+        tree = self.phantom.tree
+        self._access_path = tree.path(tree.root, int(np.argmax(tree.depth)))
+        pts = tree.points_mm[self._access_path]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        w = self.wire_params
+        depth = START_DEPTH_MM + np.arange(w.n_links + 1) * w.link_mm
+        if depth[-1] > s[-1]:
+            raise ValueError("the access vessel is shorter than the dynamic wire")
+        chain = np.stack([np.interp(depth, s, pts[:, k]) for k in range(3)], axis=1)
+        # Equal link lengths along the (curved) centerline.
+        for i in range(1, len(chain)):
+            d = chain[i] - chain[i - 1]
+            chain[i] = chain[i - 1] + d / np.linalg.norm(d) * w.link_mm
+        return chain, chain[1] - chain[0]
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, seed: int | None = None) -> None:
+        """Back to the start: wire at the entry, time 0; a new ``seed`` redraws the random parts."""
+        if seed is not None:
+            self.seed = int(seed)
+        seeds = np.random.SeedSequence(self.seed).spawn(3)
+        self._rng_imaging = np.random.default_rng(seeds[0])
+        rng_wire, rng_motion = np.random.default_rng(seeds[1]), np.random.default_rng(seeds[2])
+        self._physics.restore(self._initial_state)
+        roll = float(rng_wire.uniform(0.0, 2 * math.pi))
+        tree = self.phantom.tree
+        ahead = int(tree.containing_node(self._start_position + 12.0 * self._start_direction)[0])
+        self._track = BaseTrack(tree.points_mm, tree.path(tree.root, ahead), START_DEPTH_MM)
+        self._motion_phase = rng_motion.uniform(0.0, 2 * math.pi, size=2)
+        self.sim_time_s = 0.0
+        self.last = CommandResult(0, 0.0, 0.0, 0.0)
+        # The initial roll is a command like any other: the wire settles in the vessel.
+        self._execute(0.0, roll)
+        self.sim_time_s = 0.0
+        self._update_truth()
+
+    def command(self, translate_mm: float, rotate_deg: float) -> CommandResult:
+        """Advance (> 0) or retract (< 0) the wire and roll it, at the configured speeds."""
+        p = self.physics_params
+        for name, value, limit in (("translate_mm", translate_mm, p.max_translate_mm),
+                                   ("rotate_deg", rotate_deg, p.max_rotate_deg)):
+            if not isinstance(value, int | float) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+            if abs(value) > limit:
+                raise ValueError(f"{name}={value} exceeds the limit of {limit}")
+        self.last = self._execute(float(translate_mm), math.radians(float(rotate_deg)))
+        self.sim_time_s += self.last.duration_s
+        self._update_truth()
+        return self.last
+
+    def _execute(self, translate_mm: float, rotate_rad: float) -> CommandResult:
+        p, track, phys = self.physics_params, self._track, self._physics
+        duration = max(abs(translate_mm) / p.translate_speed_mm_s,
+                       abs(math.degrees(rotate_rad)) / p.rotate_speed_deg_s)
+        n = max(math.ceil(duration / p.dt_s - 1e-9), 1)
+        ds, dphi = translate_mm / n, rotate_rad / n
+        max_force = 0.0
+        tree = self.phantom.tree
+        for i in range(n):
+            if ds != 0 and i % STEER_EVERY == 0:
+                # Head for the vessel the wire occupies a few links ahead of its base.
+                ahead = phys.joint_position_mm(STEER_LINK)
+                track.steer(tree.path(tree.root, int(tree.containing_node(ahead)[0])))
+            if ds > 0:
+                step = min(ds, self._max_insertion_mm - track.insertion_mm)
+                # A jammed wire does not advance: the grip never runs more than MAX_LEAD_MM
+                # ahead of the wire's base (else it drags the wire through the wall).
+                lead = np.linalg.norm(track.position_mm - phys.joint_position_mm(0))
+                if step > 0 and lead < MAX_LEAD_MM:
+                    track.move(step)
+            elif ds < 0:
+                track.move(ds)
+            if dphi:
+                track.roll(dphi)
+                phys.roll_material(dphi)
+            phys.drive(track.position_mm, track.quat)
+            max_force = max(max_force, phys.step())
+        phys.release()
+        return CommandResult(steps=n, max_force_n=max_force, duration_s=n * p.dt_s,
+                             insertion_mm=track.insertion_mm)
+
+    def _update_truth(self) -> None:
+        chain = self._physics.chain_mm()
+        if not np.isfinite(chain).all():
+            raise SimulationError("physics produced NaN")
+        clearance = self.phantom.tree.lumen_clearance_mm(chain)
+        worst = float(clearance.max())
+        if worst > self.physics_params.escape_mm:
+            raise SimulationError(f"the wire left the lumen by {worst:.1f} mm")
+        self._chain = chain
+        self._clearance = clearance
+
+    # ------------------------------------------------------------------ ground truth
+    @property
+    def tip_mm(self) -> Vec:
+        """The true tip position (3,), anatomy frame, mm."""
+        return self._chain[-1].copy()
+
+    @property
+    def tip_direction(self) -> Vec:
+        """The unit direction the tip points (3,), anatomy frame."""
+        return self._physics.tip_direction()
+
+    @property
+    def chain_mm(self) -> Vec:
+        """The dynamic distal wire: base, joints, tip (n_links + 2, 3), mm."""
+        return self._chain.copy()
+
+    @property
+    def wire_mm(self) -> Vec:
+        """The whole wire inside the body, entry to tip (M, 3), mm: the trail, then the chain."""
+        trail = self._track.trail_mm()[:-1]
+        return np.vstack([self.phantom.entry.point_mm[None], trail, self._chain])
+
+    @property
+    def insertion_mm(self) -> float:
+        """How far the robot has pushed the wire since the start (mm)."""
+        return self._track.insertion_mm
+
+    @property
+    def max_clearance_mm(self) -> float:
+        """The worst wire point's distance outside the lumen tubes after the last command (mm;
+        negative: every point inside)."""
+        return float(self._clearance.max())
+
+    @property
+    def branch_id(self) -> int:
+        """The tree branch the tip is in."""
+        tree = self.phantom.tree
+        return int(tree.branch_ids[tree.containing_node(self._chain[-1])[0]])
+
+    # ------------------------------------------------------------------ motion and imaging
+    def motion_transform(self, t_s: float | None = None) -> tuple[Vec, float]:
+        """(4x4 rigid transform of the anatomy at time t, radius scale)."""
+        t = self.sim_time_s if t_s is None else t_s
+        m = self.motion
+        T = np.eye(4)
+        if m.breath_amplitude_mm > 0:
+            axis = np.asarray(m.breath_axis, float)
+            T[:3, 3] = axis / np.linalg.norm(axis) * m.breath_amplitude_mm * math.sin(
+                2 * math.pi * t / m.breath_period_s + self._motion_phase[0])
+        scale = 1.0 + m.pulse_amplitude * math.sin(2 * math.pi * t / m.pulse_period_s
+                                                   + self._motion_phase[1])
+        return T, scale
+
+    def render(self) -> Rendered:
+        """A fluoroscopy frame with its ground truth (wire mask, tip pixel, vessel mask)."""
+        if self._renderer is None:
+            self._renderer = FluoroRenderer(self.phantom.tree, self.camera, self.fluoro_params,
+                                            seed=self.seed)
+        T, scale = self.motion_transform()
+        wire = self.wire_mm @ T[:3, :3].T + T[:3, 3]
+        if self.motion.enabled:
+            return self._renderer.render(wire, self._rng_imaging, vessel_transform=T,
+                                         radius_scale=scale)
+        return self._renderer.render(wire, self._rng_imaging)
+
+    def frame(self) -> Frame:
+        """What the C-arm delivers: the image, the calibrated camera, the time stamp."""
+        rendered = self.render()
+        self.last_rendered = rendered
+        return Frame(image=rendered.image, camera=self.camera, t_s=self.sim_time_s)
+
+    def close(self) -> None:
+        """Release the physics client; safe to call twice."""
+        self._physics.close()
+
+    def __enter__(self) -> Simulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
