@@ -77,12 +77,8 @@ class KinematicWorld:
                  fluoro: FluoroParams = _FLUORO):
         self.phantom, self.wire_params, self.physics_params = phantom, wire, physics
         self.fluoro_params = fluoro
-        self.task = None if task is None else phantom.task(task)
-        view = self.task.view if self.task else next(iter(phantom.views), None)
-        if view is None:
-            raise ValueError(f"phantom {phantom.name} has no C-arm view")
-        self.view = view
-        self.camera: Camera = phantom.camera(view)
+        self.task, self.view = phantom.task_view(task)
+        self.camera: Camera = phantom.camera(self.view)
         self._renderer: FluoroRenderer | None = None
         self._start_s = START_DEPTH_MM + wire.dynamic_length_mm
         self._max_insertion_mm = wire.length_mm - wire.dynamic_length_mm - START_DEPTH_MM

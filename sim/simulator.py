@@ -94,12 +94,8 @@ class Simulator:
                  motion: MotionParams = MotionParams(), fluoro: FluoroParams = FluoroParams()):
         self.phantom, self.wire_params, self.physics_params = phantom, wire, physics
         self.motion, self.fluoro_params = motion, fluoro
-        self.task = None if task is None else phantom.task(task)
-        view = self.task.view if self.task else next(iter(phantom.views), None)
-        if view is None:
-            raise ValueError(f"phantom {phantom.name} has no C-arm view")
-        self.view = view
-        self.camera: Camera = phantom.camera(view)
+        self.task, self.view = phantom.task_view(task)
+        self.camera: Camera = phantom.camera(self.view)
         self._renderer: FluoroRenderer | None = None
         chain, direction = self._initial_chain()
         self._start_position, self._start_direction = chain[0], direction

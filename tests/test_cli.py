@@ -126,3 +126,20 @@ def test_bad_phantom_file_through_the_real_console_script(tmp_path):
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
     assert "phantom.json: malformed JSON at line 1" in proc.stderr
     assert not (tmp_path / "o.png").exists()
+
+
+def test_export_cta_writes_a_nifti_of_the_phantom(tmp_path, capsys):
+    import nibabel as nib
+
+    out = tmp_path / "cta.nii.gz"
+    code, text, err = run(capsys, "phantom", "export-cta", "--spacing-mm", "3", "--out", str(out))
+    assert code == 0, err
+    image = nib.load(out)
+    volume = np.asarray(image.dataobj)
+    assert volume.dtype == np.int16 and volume.ndim == 3
+    # a centerline point of the iliac (LPS) maps, through the RAS affine, to contrast
+    tree = default_phantom().tree
+    point_lps = tree.points_mm[tree.path(tree.root, int(tree.leaves[0]))[40]]
+    ras = point_lps * np.array([-1, -1, 1])
+    ijk = np.round(np.linalg.inv(image.affine) @ np.append(ras, 1))[:3].astype(int)
+    assert volume[tuple(ijk)] > 200

@@ -5,7 +5,6 @@ import pytest
 
 from vp3d.phantoms import (
     AnatomyParams,
-    default_phantom,
     false_intersections,
     generate_phantom,
     random_params,
@@ -13,11 +12,6 @@ from vp3d.phantoms import (
 from vp3d.phantoms.anatomy import RADIUS_RANGES_MM, build_anatomy, clearance_violations
 
 ROUTE_NEAR_MM = 15.0
-
-
-@pytest.fixture(scope="module")
-def phantom():
-    return default_phantom()
 
 
 def test_five_tasks_of_distinct_targets_and_views(phantom):

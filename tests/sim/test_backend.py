@@ -6,18 +6,12 @@ import numpy as np
 import pytest
 
 from vp3d.interfaces import BackendError, Frame, Imager, Robot
-from vp3d.phantoms import default_phantom
 from vp3d.sim.backend import SimBackend
 from vp3d.sim.kinematic import KinematicWorld
 from vp3d.sim.params import LatencyParams
 from vp3d.sim.simulator import SimulationError, Simulator
 
 COMMANDS = [(10.0, 0.0), (5.0, 30.0), (-3.0, -15.0), (12.0, 90.0)]
-
-
-@pytest.fixture(scope="module")
-def phantom():
-    return default_phantom()
 
 
 @pytest.fixture(scope="module")

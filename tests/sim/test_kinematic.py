@@ -7,16 +7,10 @@ import numpy as np
 import pytest
 
 from vp3d.interfaces import Frame
-from vp3d.phantoms import default_phantom
 from vp3d.sim import simulator
 from vp3d.sim.kinematic import START_DEPTH_MM, KinematicWorld
 from vp3d.sim.params import PhysicsParams, WireParams
 from vp3d.sim.simulator import CommandResult, SimulationError
-
-
-@pytest.fixture(scope="module")
-def phantom():
-    return default_phantom()
 
 
 def tip_arc_mm(world):

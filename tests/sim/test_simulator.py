@@ -5,16 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from vp3d.phantoms import default_phantom
 from vp3d.sim.params import MotionParams
 from vp3d.sim.simulator import Simulator
 
 LUMEN_MARGIN_MM = 0.5  # the bound: distance to centerline <= local radius + 0.5 mm
-
-
-@pytest.fixture(scope="module")
-def phantom():
-    return default_phantom()
 
 
 @pytest.fixture(scope="module")

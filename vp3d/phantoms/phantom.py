@@ -147,6 +147,15 @@ class Phantom:
             raise InputError(f"unknown task {number} (known: {sorted(self.tasks)})", field="task")
         return self.tasks[number]
 
+    def task_view(self, task: int | None) -> tuple[Task | None, str]:
+        """The task (None for none) and the name of the view to image it in: the task's own
+        view, or the first view when no task is given."""
+        chosen = None if task is None else self.task(task)
+        view = chosen.view if chosen else next(iter(self.views), None)
+        if view is None:
+            raise InputError(f"phantom {self.name} has no C-arm view", field="views")
+        return chosen, view
+
     def camera(self, view: str) -> Camera:
         """The camera of a named view."""
         if view not in self.views:
