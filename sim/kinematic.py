@@ -111,15 +111,8 @@ class KinematicWorld:
         (nothing moves) for NaN/inf/non-numbers or values beyond the PhysicsParams limits."""
         self._check_open()
         p = self.physics_params
-        for name, value, limit in (("translate_mm", translate_mm, p.max_translate_mm),
-                                   ("rotate_deg", rotate_deg, p.max_rotate_deg)):
-            if not isinstance(value, int | float) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-            if abs(value) > limit:
-                raise ValueError(f"{name}={value} exceeds the limit of {limit}")
-        duration = max(abs(translate_mm) / p.translate_speed_mm_s,
-                       abs(rotate_deg) / p.rotate_speed_deg_s)
-        n = max(math.ceil(duration / p.dt_s - 1e-9), 1)
+        p.check_command(translate_mm, rotate_deg)
+        n = p.steps_for(translate_mm, rotate_deg)
         self.roll_rad += math.radians(float(rotate_deg))
         lo, hi = self._start_s, self._start_s + self._max_insertion_mm
         self._slide(float(np.clip(self._s + float(translate_mm), lo, hi)) - self._s)

@@ -91,6 +91,22 @@ class PhysicsParams:
                non_negative=("wall_friction",))
 
 
+    def check_command(self, translate_mm: float, rotate_deg: float) -> None:
+        """ValueError unless both are finite numbers within the single-command limits."""
+        for name, value, limit in (("translate_mm", translate_mm, self.max_translate_mm),
+                                   ("rotate_deg", rotate_deg, self.max_rotate_deg)):
+            if not isinstance(value, int | float) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+            if abs(value) > limit:
+                raise ValueError(f"{name}={value} exceeds the limit of {limit}")
+
+    def steps_for(self, translate_mm: float, rotate_deg: float) -> int:
+        """Physics steps one command takes at the configured speeds (at least one)."""
+        duration = max(abs(translate_mm) / self.translate_speed_mm_s,
+                       abs(rotate_deg) / self.rotate_speed_deg_s)
+        return max(math.ceil(duration / self.dt_s - 1e-9), 1)
+
+
 @dataclass(frozen=True)
 class MotionParams:
     """Vessel motion (off by default): respiratory translation along ``breath_axis`` (mostly

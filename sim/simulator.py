@@ -146,12 +146,7 @@ class Simulator:
     def command(self, translate_mm: float, rotate_deg: float) -> CommandResult:
         """Advance (> 0) or retract (< 0) the wire and roll it, at the configured speeds."""
         p = self.physics_params
-        for name, value, limit in (("translate_mm", translate_mm, p.max_translate_mm),
-                                   ("rotate_deg", rotate_deg, p.max_rotate_deg)):
-            if not isinstance(value, int | float) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-            if abs(value) > limit:
-                raise ValueError(f"{name}={value} exceeds the limit of {limit}")
+        p.check_command(translate_mm, rotate_deg)
         self.last = self._execute(float(translate_mm), math.radians(float(rotate_deg)))
         self.sim_time_s += self.last.duration_s
         self._update_truth()
@@ -159,9 +154,7 @@ class Simulator:
 
     def _execute(self, translate_mm: float, rotate_rad: float) -> CommandResult:
         p, track, phys = self.physics_params, self._track, self._physics
-        duration = max(abs(translate_mm) / p.translate_speed_mm_s,
-                       abs(math.degrees(rotate_rad)) / p.rotate_speed_deg_s)
-        n = max(math.ceil(duration / p.dt_s - 1e-9), 1)
+        n = p.steps_for(translate_mm, math.degrees(rotate_rad))
         ds, dphi = translate_mm / n, rotate_rad / n
         max_force = 0.0
         tree = self.phantom.tree
