@@ -108,8 +108,7 @@ class Simulator:
     def _initial_chain(self) -> tuple[Vec, Vec]:
         """Joint positions along the access vessel's centerline, from START_DEPTH_MM on."""
         tree = self.phantom.tree
-        self._access_path = tree.path(tree.root, int(np.argmax(tree.depth)))
-        pts = tree.points_mm[self._access_path]
+        pts = tree.points_mm[tree.path(tree.root, int(np.argmax(tree.depth)))]
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
         w = self.wire_params
         depth = START_DEPTH_MM + np.arange(w.n_links + 1) * w.link_mm
