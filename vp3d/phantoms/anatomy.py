@@ -20,6 +20,7 @@ import numpy as np
 from scipy.interpolate import make_interp_spline
 
 from vp3d.errors import InputError
+from vp3d.phantoms.overlap import arc_length_from_root
 from vp3d.tree import VesselTree
 
 __all__ = ["ArchType", "AnatomyParams", "Anatomy", "Vessel", "build_anatomy", "random_params",
@@ -306,7 +307,7 @@ def clearance_violations(anatomy: Anatomy, margin_mm: float = 0.5) -> list[tuple
     gap = np.linalg.norm(pts[i] - pts[j], axis=1) - r[i] - r[j]
     close = gap < margin_mm
     i, j = i[close], j[close]
-    arc = _arc_from_root(tree)
+    arc = arc_length_from_root(tree)
     bad: set[tuple[str, str]] = set()
     for a, b in zip(i.tolist(), j.tolist()):
         lca = tree.lowest_common_ancestor(a, b)
@@ -314,19 +315,6 @@ def clearance_violations(anatomy: Anatomy, margin_mm: float = 0.5) -> list[tuple
         if along > 3 * (r[a] + r[b]) + 10.0:
             bad.add(tuple(sorted((anatomy.vessel_of_node[a], anatomy.vessel_of_node[b]))))
     return sorted(bad)
-
-
-def _arc_from_root(tree: VesselTree) -> np.ndarray:
-    """Arc length (mm) from the root to every node."""
-    arc = np.zeros(len(tree))
-    order = np.argsort(tree.depth, kind="stable")
-    par = tree.parents
-    seg = np.zeros(len(tree))
-    child = par >= 0
-    seg[child] = np.linalg.norm(tree.points_mm[child] - tree.points_mm[par[child]], axis=1)
-    for v in order[1:].tolist():
-        arc[v] = arc[par[v]] + seg[v]
-    return arc
 
 
 def build_anatomy(params: AnatomyParams = AnatomyParams(), *, seed: int = 0,
