@@ -80,10 +80,15 @@ def test_import_round_trip(byo_anatomy, tmp_path, capsys):
     assert np.allclose(loaded.tree.points_mm[loaded.tree.root], src.points_mm[src.root])
 
 
-def test_import_without_centerlines_is_a_clear_error(byo_anatomy, tmp_path, capsys):
-    code, _, err = run(capsys, "phantom", "import", "--mesh", str(byo_anatomy / "lumen.stl"),
+def test_import_of_a_mesh_without_vessels_is_a_clear_error(tmp_path, capsys):
+    import trimesh
+
+    blob = tmp_path / "blob.stl"
+    trimesh.creation.icosphere(subdivisions=2, radius=20.0).export(blob)
+    code, _, err = run(capsys, "phantom", "import", "--mesh", str(blob),
                        "--out", str(tmp_path / "x"))
-    assert code == 2 and "--centerlines" in err and not (tmp_path / "x").exists()
+    assert code == 2 and "blob.stl" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
 
 
 def test_generate_writes_a_loadable_variant(tmp_path, capsys):

@@ -1,0 +1,232 @@
+"""Guidewire endpoint candidates: the Zhang-Suen skeleton of a wire mask, short spurs pruned,
+and the skeleton pixels with exactly one 8-neighbour (as the paper: "the skeleton points that
+have one adjacent are presumed to be candidate endpoints").
+
+A clean wire gives exactly two candidates: the tip and the proximal end (where the wire leaves
+the image or fades). Each candidate also carries its *along-wire distance* from the proximal
+side of its skeleton component (the pixels within ``border_px`` of the image border or, for a
+component that does not reach the border, its endpoint nearest the border): the tip is the
+candidate farthest along the wire, which the tracker uses to (re-)acquire without an operator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from skimage.morphology import skeletonize
+
+__all__ = ["EndpointParams", "WireSkeleton", "analyze_wire", "wire_endpoints", "as_mask"]
+
+_NEIGHBOURS = np.ones((3, 3), np.float32)   # _degree: 8-neighbour counts (pruning)
+_STEPS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+@dataclass(frozen=True)
+class EndpointParams:
+    """``close_px``: radius of the morphological closing applied first (bridges gaps in the
+    mask up to about twice this; 0 turns it off). ``min_area_px``: mask components smaller
+    than this are dropped before skeletonizing (noise specks). ``prune_px``: skeleton branches
+    shorter than this from an endpoint to a junction are spurs and removed (repeated
+    ``prune_rounds`` times). ``bridge_px``: skeleton endpoints of different pieces this close
+    are joined (a gap in the mask; the pieces count as one wire). ``min_length_px``: joined
+    pieces with fewer skeleton pixels are dropped (blobs and short strokes are not a wire).
+    ``border_px``: skeleton pixels this close to the image border are where the wire leaves
+    the image (its proximal side). Defaults: measured on simulator sequences
+    (``experiments/perception_eval.py``); ``prune_px`` = 10 removes Zhang-Suen spurs of
+    2-4 px wide masks but also a J tip's hook shorter than that in projection."""
+
+    close_px: int = 0
+    min_area_px: int = 6
+    prune_px: int = 10
+    prune_rounds: int = 3
+    bridge_px: int = 12
+    min_length_px: int = 15
+    border_px: int = 3
+
+    def __post_init__(self) -> None:
+        for name in ("close_px", "min_area_px", "prune_px", "prune_rounds", "bridge_px",
+                     "min_length_px", "border_px"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"EndpointParams.{name} must be an int >= 0, got {v!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class WireSkeleton:
+    """``skeleton`` bool (H, W), pruned; ``endpoints_px`` (K, 2) float (col, row) candidates;
+    ``along_px`` (K,) along-wire distance of each from its wire's proximal side (px);
+    ``wire_id`` (K,) which wire (skeleton pieces joined across gaps) each belongs to;
+    ``anchored`` (K,) whether that wire reaches the image border (then its proximal side is
+    known; for a wire inside the image it is a guess: its endpoint nearest the border)."""
+
+    skeleton: NDArray[np.bool_]
+    endpoints_px: NDArray[np.float64]
+    along_px: NDArray[np.float64]
+    wire_id: NDArray[np.int64]
+    anchored: NDArray[np.bool_]
+
+
+def as_mask(mask: object) -> NDArray[np.bool_]:
+    """A 2D bool array from ``mask`` (bool or numbers; > 0.5 is wire, NaN is not); ValueError
+    for anything that is not a 2D numeric or bool array."""
+    arr = np.asarray(mask)
+    if arr.ndim != 2 or arr.size == 0 or not (arr.dtype == bool
+                                              or np.issubdtype(arr.dtype, np.number)):
+        raise ValueError(f"mask must be a non-empty 2D bool or numeric array, got "
+                         f"{getattr(arr, 'dtype', type(mask))} {getattr(arr, 'shape', '')}")
+    if arr.dtype == bool:
+        return arr
+    with np.errstate(invalid="ignore"):
+        return np.nan_to_num(arr.astype(np.float64), nan=0.0) > 0.5
+
+
+def _degree(skel: np.ndarray) -> np.ndarray:
+    """8-neighbour count of every skeleton pixel (0 off the skeleton)."""
+    u8 = skel.astype(np.uint8)
+    n = cv2.filter2D(u8, cv2.CV_16S, _NEIGHBOURS, borderType=cv2.BORDER_CONSTANT) - u8
+    return np.where(skel, n, 0)
+
+
+def _prune(skel: np.ndarray, prune_px: int, rounds: int) -> np.ndarray:
+    """Remove branches shorter than ``prune_px`` that run from an endpoint to a junction."""
+    H, W = skel.shape
+    for _ in range(rounds):
+        deg = _degree(skel)
+        ends = np.argwhere(deg == 1)
+        removed = False
+        for r0, c0 in ends:
+            path, prev, cur = [(r0, c0)], None, (r0, c0)
+            while len(path) <= prune_px:
+                nxt = [(cur[0] + dr, cur[1] + dc) for dr, dc in _STEPS
+                       if 0 <= cur[0] + dr < H and 0 <= cur[1] + dc < W
+                       and skel[cur[0] + dr, cur[1] + dc] and (cur[0] + dr, cur[1] + dc) != prev
+                       and (cur[0] + dr, cur[1] + dc) not in path]
+                if len(nxt) != 1 or deg[nxt[0]] >= 3:
+                    break
+                prev, cur = cur, nxt[0]
+                path.append(cur)
+            else:
+                continue          # long enough: a real branch
+            at_junction = any(deg[p] >= 3 for p in nxt) if nxt else False
+            if at_junction and len(path) < prune_px:
+                rr, cc = zip(*path)
+                skel[list(rr), list(cc)] = False
+                removed = True
+        if not removed:
+            break
+        # Removing a spur can leave a 2-px stub at the junction; a thinning pass cleans it.
+        skel = skeletonize(skel, method="zhang")
+    return skel
+
+
+def analyze_wire(mask: object, params: EndpointParams = EndpointParams()) -> WireSkeleton:
+    """Skeleton, endpoint candidates and their along-wire distances of a wire ``mask`` (see
+    the module docstring). An empty mask gives no candidates. ValueError only if ``mask`` is
+    not a 2D bool/numeric array."""
+    m = as_mask(mask)
+    H, W = m.shape
+    full = np.zeros((H, W), bool)
+    none = WireSkeleton(full, np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64),
+                        np.zeros(0, bool))
+    u8 = m.astype(np.uint8)
+    x, y, w, h = cv2.boundingRect(u8)
+    if w == 0 or h == 0:
+        return none
+    # Work on the mask's bounding box, with a margin for the closing (and 1 px more, so the
+    # skeleton may end at the image border).
+    pad = params.close_px + 1
+    x0, y0, x1, y1 = max(x - pad, 0), max(y - pad, 0), min(x + w + pad, W), min(y + h + pad, H)
+    crop = u8[y0:y1, x0:x1].copy()
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(crop, connectivity=8)
+    small = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] < params.min_area_px) + 1
+    if len(small):
+        crop[np.isin(labels, small)] = 0
+    if params.close_px > 0:
+        k = 2 * params.close_px + 1
+        crop = cv2.morphologyEx(crop, cv2.MORPH_CLOSE,
+                                cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    if not crop.any():
+        return none
+    skel = _prune(skeletonize(crop > 0, method="zhang"), params.prune_px, params.prune_rounds)
+    graph = _Graph(skel, params.bridge_px)
+    keep = graph.sizes[graph.comp] >= params.min_length_px      # per skeleton pixel
+    ends = graph.ends[keep[graph.ends]]
+    rr, cc = graph.rr, graph.cc
+    b = params.border_px
+    near = (rr + y0 <= b) | (rr + y0 >= H - 1 - b) | (cc + x0 <= b) | (cc + x0 >= W - 1 - b)
+    along = graph.along(ends, near, (H, W), (y0, x0))
+    full[y0:y1, x0:x1][rr[keep], cc[keep]] = True
+    pts = np.stack([cc[ends] + x0, rr[ends] + y0], axis=1).astype(np.float64)
+    wire_id = graph.comp[ends].astype(np.int64)
+    anchored = np.isin(wire_id, graph.comp[near])
+    return WireSkeleton(full, pts.reshape(-1, 2), along, wire_id, anchored)
+
+
+class _Graph:
+    """The skeleton as a graph: 8-neighbour edges (length 1 or sqrt 2) plus *bridges* between
+    endpoints of different pieces closer than ``bridge_px`` (a gap in the mask), their
+    connected components (``comp`` per pixel, ``sizes`` in pixels) and endpoints (indices)."""
+
+    def __init__(self, skel: np.ndarray, bridge_px: float):
+        rr, cc = np.nonzero(skel)
+        self.rr, self.cc = rr, cc
+        h, w = skel.shape
+        ids = np.full((h + 2, w + 2), -1, np.int64)      # padded: no bounds checks below
+        ids[rr + 1, cc + 1] = np.arange(len(rr))
+        src, dst, wt = [], [], []
+        for dr, dc in ((0, 1), (1, -1), (1, 0), (1, 1)):  # each undirected edge once
+            other = ids[rr + 1 + dr, cc + 1 + dc]
+            ok = other >= 0
+            src.append(np.flatnonzero(ok)), dst.append(other[ok])
+            wt.append(np.full(int(ok.sum()), np.hypot(dr, dc)))
+        n = len(rr)
+        src_a, dst_a, wt_a = np.concatenate(src), np.concatenate(dst), np.concatenate(wt)
+        deg = np.bincount(src_a, minlength=n) + np.bincount(dst_a, minlength=n)
+        self.ends = np.flatnonzero(deg == 1)
+        g = coo_matrix((wt_a, (src_a, dst_a)), shape=(n, n)).tocsr()
+        _, piece = connected_components(g, directed=False)
+        e = self.ends
+        if len(e) > 1 and bridge_px > 0:
+            d = np.hypot(rr[e, None] - rr[None, e], cc[e, None] - cc[None, e])
+            i, j = np.nonzero((d <= bridge_px) & (piece[e, None] != piece[None, e]))
+            up = i < j
+            src_a = np.r_[src_a, e[i[up]]]
+            dst_a = np.r_[dst_a, e[j[up]]]
+            wt_a = np.r_[wt_a, d[i[up], j[up]]]
+        self.graph = coo_matrix((wt_a, (src_a, dst_a)), shape=(n, n)).tocsr()
+        _, self.comp = connected_components(self.graph, directed=False)
+        self.sizes = np.bincount(self.comp)
+
+    def along(self, ends: np.ndarray, near: np.ndarray, shape: tuple[int, int],
+              offset: tuple[int, int]) -> NDArray[np.float64]:
+        """Geodesic distance from each endpoint's component's proximal side (its pixels
+        ``near`` the image border, else its endpoint nearest the border) to each endpoint."""
+        if len(ends) == 0:
+            return np.zeros(0)
+        rr, cc, comp = self.rr, self.cc, self.comp
+        H, W = shape
+        y0, x0 = offset
+        starts = []
+        for lab in np.unique(comp[ends]):
+            mine = np.flatnonzero((comp == lab) & near)
+            if len(mine) == 0:
+                cand = ends[comp[ends] == lab]
+                edge = np.minimum.reduce([rr[cand] + y0, H - 1 - rr[cand] - y0, cc[cand] + x0,
+                                          W - 1 - cc[cand] - x0])
+                mine = cand[[int(np.argmin(edge))]]
+            starts.extend(mine.tolist())
+        dist = dijkstra(self.graph, directed=False, indices=starts, min_only=True)
+        d = dist[ends]
+        return np.where(np.isfinite(d), d, 0.0).astype(np.float64)
+
+
+def wire_endpoints(mask: object, params: EndpointParams = EndpointParams()) -> NDArray[np.float64]:
+    """Endpoint candidates (K, 2) float (col, row) of a wire ``mask``: Zhang-Suen skeleton
+    pixels with exactly one 8-neighbour after spur pruning. ValueError only for a non-2D or
+    non-numeric mask; an empty mask gives (0, 2)."""
+    return analyze_wire(mask, params).endpoints_px

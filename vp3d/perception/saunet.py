@@ -1,0 +1,123 @@
+"""SA-UNet (Guo et al. 2020, "SA-UNet: Spatial Attention U-Net for Retinal Vessel Segmentation").
+
+A 3-level U-Net with ``base_channels`` (16) channels at full resolution, doubling per level
+(16, 32, 64, bottleneck 128). Every conv block is ``conv3x3 -> DropBlock -> BatchNorm -> ReLU``
+twice; the bottleneck has one spatial-attention block between its two convolutions; up-sampling
+is a stride-2 3x3 transposed convolution, as in the paper's reference code. With the defaults the
+model has 537,011 parameters (the paper reports 0.54 M).
+
+Input: (B, 1, H, W) float32 image, H and W multiples of 8 (the three poolings). Output: (B, 1, H,
+W) logits (apply a sigmoid for the wire probability).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["SAUNetConfig", "SAUNet", "DropBlock2d", "SpatialAttention", "count_parameters"]
+
+
+@dataclass(frozen=True)
+class SAUNetConfig:
+    """Architecture: ``base_channels`` at full resolution; DropBlock ``block_size_px`` (7 in the
+    paper) and ``drop_prob`` (the fraction of activations dropped while training)."""
+
+    base_channels: int = 16
+    block_size_px: int = 7
+    drop_prob: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.base_channels < 1 or self.block_size_px < 1 or not 0 <= self.drop_prob < 1:
+            raise ValueError(f"invalid SAUNetConfig {self}")
+
+
+class DropBlock2d(nn.Module):
+    """DropBlock (Ghiasi et al. 2018): drops contiguous ``block_size`` squares of a feature map
+    while training (identity in eval mode), rescaling the rest to keep the expected sum."""
+
+    def __init__(self, drop_prob: float, block_size: int):
+        super().__init__()
+        self.drop_prob, self.block_size = float(drop_prob), int(block_size)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.drop_prob == 0.0:
+            return x
+        _, _, h, w = x.shape
+        block = min(self.block_size, h, w)
+        # Seed rate so that about drop_prob of the activations end up inside a dropped block.
+        valid = max((h - block + 1) * (w - block + 1), 1)
+        gamma = self.drop_prob * h * w / (block * block * valid)
+        seeds = (torch.rand_like(x) < gamma).to(x.dtype)
+        mask = 1.0 - F.max_pool2d(seeds, block, stride=1, padding=block // 2)
+        if block % 2 == 0:
+            mask = mask[:, :, :h, :w]
+        return x * mask * (mask.numel() / mask.sum().clamp_min(1.0))
+
+
+class SpatialAttention(nn.Module):
+    """Channel-wise max and mean -> 7x7 conv -> sigmoid; the input is multiplied by the map."""
+
+    def __init__(self, kernel_size: int = 7):
+        super().__init__()
+        self.conv = nn.Conv2d(2, 1, kernel_size, padding=kernel_size // 2, bias=False)
+
+    def attention(self, x: torch.Tensor) -> torch.Tensor:
+        """The (B, 1, H, W) attention map in (0, 1)."""
+        pooled = torch.cat([x.amax(dim=1, keepdim=True), x.mean(dim=1, keepdim=True)], dim=1)
+        return torch.sigmoid(self.conv(pooled))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.attention(x)
+
+
+def _conv(cin: int, cout: int, cfg: SAUNetConfig) -> list[nn.Module]:
+    return [nn.Conv2d(cin, cout, 3, padding=1), DropBlock2d(cfg.drop_prob, cfg.block_size_px),
+            nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
+
+
+def _block(cin: int, cout: int, cfg: SAUNetConfig) -> nn.Sequential:
+    return nn.Sequential(*_conv(cin, cout, cfg), *_conv(cout, cout, cfg))
+
+
+class SAUNet(nn.Module):
+    """The SA-UNet; see the module docstring for the shapes."""
+
+    def __init__(self, config: SAUNetConfig = SAUNetConfig()):
+        super().__init__()
+        self.config = config
+        c = config.base_channels
+        self.enc = nn.ModuleList([_block(1, c, config), _block(c, 2 * c, config),
+                                  _block(2 * c, 4 * c, config)])
+        self.bottleneck_in = nn.Sequential(*_conv(4 * c, 8 * c, config))
+        self.attention = SpatialAttention(7)
+        self.bottleneck_out = nn.Sequential(*_conv(8 * c, 8 * c, config))
+        self.up = nn.ModuleList([
+            nn.ConvTranspose2d(8 * c, 4 * c, 3, stride=2, padding=1, output_padding=1),
+            nn.ConvTranspose2d(4 * c, 2 * c, 3, stride=2, padding=1, output_padding=1),
+            nn.ConvTranspose2d(2 * c, c, 3, stride=2, padding=1, output_padding=1)])
+        self.dec = nn.ModuleList([_block(8 * c, 4 * c, config), _block(4 * c, 2 * c, config),
+                                  _block(2 * c, c, config)])
+        self.head = nn.Conv2d(c, 1, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 4 or x.shape[1] != 1 or x.shape[2] % 8 or x.shape[3] % 8:
+            raise ValueError(f"SAUNet wants (B, 1, H, W) with H, W multiples of 8, got "
+                             f"{tuple(x.shape)}")
+        skips = []
+        for block in self.enc:
+            x = block(x)
+            skips.append(x)
+            x = F.max_pool2d(x, 2)
+        x = self.bottleneck_out(self.attention(self.bottleneck_in(x)))
+        for up, dec, skip in zip(self.up, self.dec, reversed(skips)):
+            x = dec(torch.cat([up(x), skip], dim=1))
+        return self.head(x)
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Trainable parameters (BatchNorm running statistics are buffers, not counted)."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
