@@ -1,0 +1,272 @@
+"""Registration and lifting experiment (issue 5): prints the table and writes
+results/registration/registration.md.
+
+Part 1 (rigid): known perturbations (each translation component uniform in ±10 mm, each rotation
+component in ±10°) on the default phantom's five task views and procedural variants; 2D points
+= the true projected centerline densified to ~1 px, 0.5 px noise, 30 % clutter, a detector
+window that shows at most 60 % of the tree. Part 2 (non-rigid): the same with a smooth random
+deformation (peak 5 mm). Part 3 (lifting): oracle-driven simulator runs on the five tasks with
+respiratory (5 mm) and cardiac (5 %) motion; every frame is registered from the previous one
+(2D points = the moving projected centerline with noise; a rigid chain, used for the lifting,
+and a non-rigid chain, timed) and the rendered tip lifted both ways. The 3D tip error is the
+distance from the true tip (inside the lumen, off the centerline by up to a radius) to the
+lifted estimate (the centerline point moved onto the viewing ray; the centerline point itself
+is reported too), divided by the local radius.
+
+    .venv/bin/python experiments/registration.py [--trials 4] [--variants 2] [--commands 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vp3d.geometry import se3
+from vp3d.lifting import lift_tip, lift_tip_naive
+from vp3d.phantoms import default_phantom, false_intersections, generate_phantom, random_params
+from vp3d.registration import register
+from vp3d.registration.synthetic import (
+    curve_distance_px,
+    densified_projection,
+    make_case,
+    reprojection_error_px,
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    trials: int = 4
+    variants: int = 2
+    commands: int = 60
+    seed: int = 0
+    out: str = "results/registration"
+
+
+def _phantoms(cfg: Config, rng: np.random.Generator):
+    yield "default", default_phantom()
+    for k in range(cfg.variants):
+        seed = int(rng.integers(1 << 30))
+        yield f"variant{k}", generate_phantom(random_params(np.random.default_rng(seed)), seed)
+
+
+def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator) -> list[dict]:
+    rows = []
+    for name, ph in _phantoms(cfg, rng):
+        P, par = ph.tree.points_mm, ph.tree.parents
+        for task in sorted(ph.tasks):
+            cam = ph.camera(ph.task(task).view)
+            for _ in range(cfg.trials):
+                case = make_case(P, par, cam, rng, deform_mm=deform_mm, deform_length_mm=25.0)
+                Z = np.zeros_like(P)
+                row = {"phantom": name, "task": task, "visible": case.visible_fraction,
+                       "before_px": reprojection_error_px(case.camera, P, np.eye(4), Z, case),
+                       "before_curve_px": curve_distance_px(case.camera, P, par, np.eye(4), Z,
+                                                            case)}
+                for label, nr in (("rigid", False), ("nonrigid", True)):
+                    if deform_mm == 0 and nr:
+                        continue
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    res = register(P, par, case.points_px, case.camera, nonrigid=nr)
+                    row[f"{label}_ms"] = 1e3 * (time.perf_counter() - t0)
+                    row[f"{label}_cpu_ms"] = 1e3 * (time.process_time() - c0)
+                    row[f"{label}_px"] = reprojection_error_px(case.camera, P, res.transform,
+                                                               res.displacements_mm, case)
+                    row[f"{label}_curve_px"] = curve_distance_px(
+                        case.camera, P, par, res.transform, res.displacements_mm, case)
+                    row[f"{label}_converged"] = res.converged
+                rows.append(row)
+    return rows
+
+
+def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
+    """Oracle-driven simulator runs; every frame registered twice from the previous frame's
+    result (a rigid chain, whose result the lifting uses, and a non-rigid chain, timed), the
+    rendered tip lifted constrained and naive."""
+    from vp3d.sim import MotionParams, SimulationError, Simulator
+    from vp3d.sim.oracle import Oracle
+
+    ph = default_phantom()
+    tree = ph.tree
+    P, par = tree.points_mm, tree.parents
+    frames: list[dict] = []
+    times: dict[str, list[float]] = {k: [] for k in ("rigid_ms", "rigid_cpu_ms", "nonrigid_ms",
+                                                     "nonrigid_cpu_ms", "lift_cpu_ms")}
+    rng = np.random.default_rng(cfg.seed + 1)
+    for task in sorted(ph.tasks):
+        sim = Simulator(ph, task, seed=cfg.seed,
+                        motion=MotionParams(breath_amplitude_mm=5.0, pulse_amplitude=0.05))
+        cam = sim.camera
+        fis = false_intersections(tree, cam)
+        fi_px = np.array([f.pixel for f in fis]).reshape(-1, 2)
+        oracle = Oracle(tree, ph.target_mm(ph.task(task).target))
+        res = res_nr = None
+        prev = tree.root
+        k = 0
+        try:
+            for k in range(cfg.commands):
+                T_m, _ = sim.motion_transform()
+                q = densified_projection(se3.transform_points(T_m, P), par, cam)
+                q = q + rng.normal(0.0, 0.5, q.shape)
+                t0, c0 = time.perf_counter(), time.process_time()
+                res = register(P, par, q, cam, init=None if res is None else res.transform,
+                               nonrigid=False)
+                wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+                t0, c0 = time.perf_counter(), time.process_time()
+                res_nr = register(P, par, q, cam,
+                                  init=None if res_nr is None else res_nr.transform,
+                                  init_displacements_mm=None if res_nr is None
+                                  else res_nr.displacements_mm, nonrigid=True)
+                wall_nr, cpu_nr = time.perf_counter() - t0, time.process_time() - c0
+                if k > 0:
+                    times["rigid_ms"].append(1e3 * wall)
+                    times["rigid_cpu_ms"].append(1e3 * cpu)
+                    times["nonrigid_ms"].append(1e3 * wall_nr)
+                    times["nonrigid_cpu_ms"].append(1e3 * cpu_nr)
+                tip_px = sim.render().tip_px
+                truth_node = int(tree.containing_node(sim.tip_mm)[0])
+                # The first frame: the wire is somewhere within 80 mm of the entry.
+                travel = 80.0 if k == 0 else None
+                c0 = time.process_time()
+                con = lift_tip(tip_px, tree, cam, res, previous_node=prev, max_travel_mm=travel)
+                times["lift_cpu_ms"].append(1e3 * (time.process_time() - c0))
+                nai = lift_tip_naive(tip_px, tree, cam, res)
+                prev = con.node
+                near = bool(len(fi_px)) and float(
+                    np.linalg.norm(fi_px - cam.project(se3.transform_points(T_m, sim.tip_mm)),
+                                   axis=1).min()) <= 15.0
+                radius = float(tree.radii_mm[truth_node])
+                true_pts = se3.transform_points(T_m, P)
+                in_view = cam.in_image(cam.project(true_pts))
+                reg_err = {}
+                for label, rr in (("rigid", res), ("nonrigid", res_nr)):
+                    est = rr.registered_points_mm(P)
+                    reg_err[f"{label}_reg_mm"] = float(
+                        np.linalg.norm(est - true_pts, axis=1)[in_view].mean())
+                frames.append({
+                    "task": task, "k": k, "near_false_intersection": near,
+                    "truth_branch": sim.branch_id, "constrained_branch": con.branch_id,
+                    "naive_branch": nai.branch_id, "registered": res.converged,
+                    "constrained_err_r": float(np.linalg.norm(con.tip_mm - sim.tip_mm)) / radius,
+                    "constrained_centerline_err_r":
+                        float(np.linalg.norm(con.point_mm - sim.tip_mm)) / radius,
+                    "naive_err_r": float(np.linalg.norm(nai.tip_mm - sim.tip_mm)) / radius,
+                    "naive_centerline_err_r":
+                        float(np.linalg.norm(nai.point_mm - sim.tip_mm)) / radius,
+                    **reg_err})
+                sim.command(*oracle.act(sim.tip_mm, sim.tip_direction))
+        except SimulationError as e:
+            print(f"task {task}: simulation stopped after {k} commands ({e})")
+        finally:
+            sim.close()
+    return frames, times
+
+
+def _rate(x) -> str:
+    x = np.asarray(x, bool)
+    return f"{100 * x.mean():.1f} % ({x.sum()}/{len(x)})" if len(x) else "n/a"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    for f, v in asdict(Config()).items():
+        ap.add_argument(f"--{f}", type=type(v), default=v)
+    cfg = Config(**vars(ap.parse_args()))
+    rng = np.random.default_rng(cfg.seed)
+    rigid = registration_trials(cfg, 0.0, rng)
+    deformed = registration_trials(cfg, 5.0, rng)
+    frames, times = lifting_runs(cfg)
+
+    def col(rows, key):
+        return np.array([r[key] for r in rows], float)
+
+    def med(x) -> str:
+        return f"{np.median(x):.1f}" if len(x) else "n/a"
+
+    lines = ["# Registration and lifting (issue 5)", "",
+             f"`.venv/bin/python experiments/registration.py` with {asdict(cfg)}.", "",
+             "Errors: *node* = mean distance between estimated and true projection of each tree "
+             "node in view; *curve* = mean distance from each estimated projected node to the true "
+             "projected centerline (the correspondence-free reprojection error, blind to sliding "
+             "along a vessel). Medians over trials. Times: *cpu* = process CPU time (one thread, "
+             "what one core would take), *wall* = elapsed on the shared machine.", "",
+             "| quantity | value |", "|---|---|"]
+
+    def add(k, v):
+        lines.append(f"| {k} | {v} |")
+
+    n = len(rigid)
+    add("rigid trials (5 views x phantoms x trials)", n)
+    add("visible fraction of the tree (median)", f"{np.median(col(rigid, 'visible')):.2f}")
+    add("error before, node / curve (median px)",
+        f"{np.median(col(rigid, 'before_px')):.1f} / "
+        f"{np.median(col(rigid, 'before_curve_px')):.1f}")
+    add("error after rigid, node / curve (median px)",
+        f"{np.median(col(rigid, 'rigid_px')):.2f} / {np.median(col(rigid, 'rigid_curve_px')):.2f}")
+    add("success: node error <= 1 px", _rate(col(rigid, "rigid_px") <= 1.0))
+    add("success: curve error <= 1 px", _rate(col(rigid, "rigid_curve_px") <= 1.0))
+    conv = col(rigid, "rigid_converged").astype(bool)
+    bad = col(rigid, "rigid_curve_px") > 1.0
+    add("curve failures flagged converged=False", f"{(bad & ~conv).sum()}/{bad.sum()}")
+    add("false alarms (curve <= 1 px, converged=False)", f"{(~bad & ~conv).sum()}/{(~bad).sum()}")
+    add("cold rigid time, cpu / wall (median ms)",
+        f"{med(col(rigid, 'rigid_cpu_ms'))} / {med(col(rigid, 'rigid_ms'))}")
+    add("cold rigid time, cpu p95 (ms)", f"{np.percentile(col(rigid, 'rigid_cpu_ms'), 95):.0f}")
+    add("deformed trials", len(deformed))
+    add("deformed: curve error rigid-only / non-rigid (median px)",
+        f"{np.median(col(deformed, 'rigid_curve_px')):.2f} / "
+        f"{np.median(col(deformed, 'nonrigid_curve_px')):.2f}")
+    add("deformed: node error rigid-only / non-rigid (median px)",
+        f"{np.median(col(deformed, 'rigid_px')):.2f} / "
+        f"{np.median(col(deformed, 'nonrigid_px')):.2f}")
+    add("deformed: trials where non-rigid <= half rigid (curve)",
+        _rate(col(deformed, "nonrigid_curve_px") <= 0.5 * col(deformed, "rigid_curve_px")))
+    add("deformed: trials where non-rigid < rigid (curve)",
+        _rate(col(deformed, "nonrigid_curve_px") < col(deformed, "rigid_curve_px")))
+    add("cold rigid + non-rigid time, cpu / wall (median ms)",
+        f"{med(col(deformed, 'nonrigid_cpu_ms'))} / {med(col(deformed, 'nonrigid_ms'))}")
+    add("warm rigid in the simulator sequences, cpu / wall (median ms)",
+        f"{med(times['rigid_cpu_ms'])} / {med(times['rigid_ms'])}")
+    if times["rigid_cpu_ms"]:
+        add("warm rigid, cpu p95 (ms)", f"{np.percentile(times['rigid_cpu_ms'], 95):.1f}")
+    add("warm rigid + non-rigid in the simulator sequences, cpu / wall (median ms)",
+        f"{med(times['nonrigid_cpu_ms'])} / {med(times['nonrigid_ms'])}")
+    add("lifting time, cpu (median ms)", med(times["lift_cpu_ms"]))
+    add("lifting frames (5 tasks)", len(frames))
+    if frames:
+        add("registered 3D error, rigid / non-rigid chain (median mm over nodes in view)",
+            f"{np.median(col(frames, 'rigid_reg_mm')):.2f} / "
+            f"{np.median(col(frames, 'nonrigid_reg_mm')):.2f}")
+        tb = np.array([f["truth_branch"] for f in frames])
+        cb = np.array([f["constrained_branch"] for f in frames])
+        nb = np.array([f["naive_branch"] for f in frames])
+        near = np.array([f["near_false_intersection"] for f in frames])
+        add("correct branch, constrained / naive (all frames)",
+            f"{_rate(cb == tb)} / {_rate(nb == tb)}")
+        add("correct branch near false intersections (tip within 15 px), constrained / naive",
+            f"{_rate((cb == tb)[near])} / {_rate((nb == tb)[near])}")
+        wrong = nb != tb
+        add("correct branch on the frames where the naive lifting is wrong, constrained",
+            _rate((cb == tb)[wrong]))
+        ce, ne = col(frames, "constrained_err_r"), col(frames, "naive_err_r")
+        add("3D tip error <= local radius, constrained / naive (tip on the viewing ray)",
+            f"{_rate(ce <= 1.0)} / {_rate(ne <= 1.0)}")
+        cc, nc = col(frames, "constrained_centerline_err_r"), col(frames, "naive_centerline_err_r")
+        add("3D tip error <= local radius, constrained / naive (centerline point)",
+            f"{_rate(cc <= 1.0)} / {_rate(nc <= 1.0)}")
+        add("3D tip error / local radius, constrained (median, p95)",
+            f"{np.median(ce):.2f}, {np.percentile(ce, 95):.2f}")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "registration.md").write_text(text)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""Topology-constrained tip lifting versus the naive nearest projected point."""
+
+import numpy as np
+import pytest
+
+from vp3d.errors import InputError
+from vp3d.geometry import Camera
+from vp3d.lifting import LiftingParams, lift_tip, lift_tip_naive, reachable_nodes
+from vp3d.tree import VesselTree
+
+
+def _polyline(points, spacing=1.0):
+    out = []
+    for a, b in zip(points[:-1], points[1:]):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        n = int(np.ceil(np.linalg.norm(b - a) / spacing))
+        out.extend(a + (b - a) * k / n for k in range(1, n + 1))
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def crossing():
+    """A trunk with branch A (horizontal, at depth y=0) and branch B (vertical, 30 mm nearer
+    the source) whose projections cross in an AP view although the vessels are apart."""
+    trunk = np.array([[0.0, 0.0, z] for z in range(0, 51)])
+    a = _polyline([(0, 0, 50), (40, 0, 50)])
+    b = _polyline([(0, 0, 10), (0, 30, 10), (20, 30, 10), (20, 30, 70)])
+    pts = np.concatenate([trunk, a, b])
+    par = np.concatenate([[-1], np.arange(50), [50], 51 + np.arange(len(a) - 1),
+                          [10], 51 + len(a) + np.arange(len(b) - 1)])
+    tree = VesselTree.from_arrays(pts, par, np.full(len(pts), 3.0))
+    cam = Camera.from_carm(1100.0, 800.0, 0.4, 512, 0.0, 0.0, isocenter_mm=(10.0, 0.0, 40.0))
+    a_nodes = np.arange(51, 51 + len(a))
+    b_nodes = np.arange(51 + len(a), len(pts))
+    return tree, cam, a_nodes, b_nodes
+
+
+def test_constrained_lifting_keeps_the_reachable_branch_at_a_false_intersection(crossing):
+    tree, cam, a_nodes, b_nodes = crossing
+    a20 = int(a_nodes[19])            # (20, 0, 50)
+    prev = int(a_nodes[14])           # (15, 0, 50): the wire came along branch A
+    uv_b = cam.project(tree.points_mm[b_nodes])
+    uv_a20 = cam.project(tree.points_mm[a20])
+    # B's projected line near the crossing; put the tip on it, 1.5 px off A's centerline (a
+    # wire against A's wall), so that the nearest projected centerline is B's.
+    near = uv_b[np.argmin(np.abs(uv_b[:, 1] - uv_a20[1]) + 50 * (uv_b[:, 1] < 0))]
+    tip = np.array([near[0], uv_a20[1] + 1.5])
+    naive = lift_tip_naive(tip, tree, cam, None)
+    lifted = lift_tip(tip, tree, cam, None, previous_node=prev, max_travel_mm=20.0)
+    branch_a = tree.branch_ids[a20]
+    assert naive.branch_id != branch_a and naive.node in set(b_nodes.tolist())
+    assert lifted.branch_id == branch_a and lifted.node in set(a_nodes.tolist())
+    # The crossing is false: the two candidates are far apart in 3D.
+    assert np.linalg.norm(naive.point_mm - lifted.point_mm) > 20.0
+    assert lifted.distance_px == pytest.approx(1.5, abs=0.5)
+
+
+def test_unconstrained_lift_equals_naive_and_point_lies_on_the_centerline(crossing):
+    tree, cam, a_nodes, _ = crossing
+    tip = cam.project(tree.points_mm[a_nodes[5]]) + np.array([0.2, 0.3])
+    a = lift_tip(tip, tree, cam, None)
+    b = lift_tip_naive(tip, tree, cam, None)
+    assert a.node == b.node and np.allclose(a.point_mm, b.point_mm)
+    assert np.linalg.norm(a.point_mm - tree.points_mm[a_nodes[5]]) < 1.0
+
+
+def test_lifting_follows_the_registration(crossing):
+    tree, cam, a_nodes, _ = crossing
+
+    class Reg:
+        transform = np.eye(4)
+        displacements_mm = np.zeros((len(tree), 3))
+
+    Reg.transform = np.array(Reg.transform)
+    Reg.transform[:3, 3] = (5.0, 0.0, 0.0)        # the vessels moved 5 mm along x
+    node = int(a_nodes[10])
+    tip = cam.project(tree.points_mm[node] + (5.0, 0.0, 0.0))
+    lifted = lift_tip(tip, tree, cam, Reg, previous_node=int(a_nodes[8]))
+    assert abs(lifted.node - node) <= 1
+    assert np.allclose(lifted.registered_mm, lifted.point_mm + (5.0, 0.0, 0.0), atol=1e-9)
+
+
+def test_tip_estimate_lies_on_the_viewing_ray_inside_the_lumen(crossing):
+    tree, cam, a_nodes, _ = crossing
+    node = int(a_nodes[20])
+    # A tip 2 mm off the centerline (radius 3 mm), across the viewing direction.
+    true_tip = tree.points_mm[node] + np.array([0.0, 0.0, 2.0])
+    tip_px = cam.project(true_tip)
+    lifted = lift_tip(tip_px, tree, cam, None, previous_node=int(a_nodes[18]))
+    assert np.allclose(cam.project(lifted.tip_mm), tip_px, atol=1e-6)
+    assert np.linalg.norm(lifted.tip_mm - lifted.point_mm) <= 3.0 + 1e-9
+    assert np.linalg.norm(lifted.tip_mm - true_tip) < np.linalg.norm(lifted.point_mm - true_tip)
+    # Far outside the lumen in the image, the estimate moves by at most the radius.
+    far = lift_tip(tip_px + np.array([0.0, 60.0]), tree, cam, None,
+                   previous_node=int(a_nodes[18]))
+    assert np.linalg.norm(far.tip_mm - far.point_mm) == pytest.approx(3.0)
+
+
+def test_the_tip_enters_a_child_branch_at_a_junction(crossing):
+    tree, cam, _, _ = crossing
+    # The wire came up the trunk (node 5); its tip is now 4 mm past the fork at node 10
+    # (branch B leaves there along the viewing ray, so it projects onto the fork).
+    tip_px = cam.project(tree.points_mm[14])
+    lifted = lift_tip(tip_px, tree, cam, None, previous_node=5, max_travel_mm=12.0)
+    assert tree.branch_ids[14] != tree.branch_ids[5]
+    assert lifted.branch_id == tree.branch_ids[14]
+    assert abs(lifted.node - 14) <= 1
+
+
+def test_reachable_nodes_match_path_lengths(crossing):
+    tree = crossing[0]
+    start = 30
+    got = set(reachable_nodes(tree, start, 25.0).tolist())
+    want = {n for n in range(len(tree)) if tree.path_length_mm(tree.path(start, n)) <= 25.0}
+    assert got == want
+
+
+def test_bad_inputs_raise(crossing):
+    tree, cam, _, _ = crossing
+    with pytest.raises(InputError):
+        lift_tip([np.nan, 1.0], tree, cam, None)
+    with pytest.raises(InputError):
+        lift_tip([1.0, 1.0], tree, cam, None, previous_node=len(tree) + 3)
+    with pytest.raises(InputError):
+        LiftingParams(tie_px=-1.0)
