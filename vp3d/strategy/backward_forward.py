@@ -1,0 +1,264 @@
+"""The paper's backward-and-forward strategy (VascularPilot3D, Algorithm 1) as a state machine.
+
+State: ``Flag_back``, ``Flag_on_Path_Last``, the step counter ``w`` and the planned path. Each
+loop :meth:`BackwardForward.step` gets the pilot's estimated tip (``L()``) and answers one command
+``C = {translate_mm, rotate_deg}``; ``M(.)`` is :meth:`VesselTree.on_path` with
+``on_path_tol_mm``; paths come from :meth:`VesselTree.path` (the LCA climb). The listing::
+
+    L1  Flag_back = Flag_on_Path_Last = True; w = 0
+    L2  while D(L(), p_e) > r_th:
+    L3    if Flag_back:
+    L4      if M(L()):  L5  C = {-10, 0}                       backward
+            else:       L6  C = {10, 0}                        forward
+                        L7  Flag_back = False; replan L() -> p_e
+          else:
+    L8      if w > w_th:
+    L9        replan L() -> p_e; w = 0
+    L10       Flag_back = True                                 redo path planning
+    L11     if M(L()):
+    L12       w = 0
+              if Flag_on_Path_Last:  L13  C = {c, 0}           forward
+              else:                  L14  C = {c, 1}           forward and rotate
+            else:                    L15  C = {-c, 1}; w += 1  backward and rotate
+
+Where the listing is silent or ambiguous we chose (each choice names its line):
+
+* **p_s** (input): the first usable tip estimate; the first path is planned from it (L1).
+* **L4/L11 "L() is True"** reads as ``M(L())``: the estimated tip is on the planned path.
+* **L5/L6** keep the listing's constant 10 mm (``backward_mm``), not a draw of ``c``.
+* **L7** replans "from L()" *after* C is sent (the notation: "C is sent ... each time it is
+  assigned"), i.e. from the next loop's estimate, where the wire now is.
+* **L5, stall guard (added)**: a tip at the insertion limit cannot back off the path, and the
+  listing would repeat L5 forever. A backward command that moved the estimate less than
+  ``stall_mm`` counts as "off the path" at L4 (go on to L6).
+* **L8-L10 then L11**: the listing falls through to L11 with the new path, whose first node is
+  the tip, so L13/L14 would push the wire deeper into the wrong branch before the backward phase
+  starts. By default the loop instead re-enters L3 with ``Flag_back`` set (so the redo begins
+  with L5 at once); ``literal_replan=True`` falls through as printed.
+* **"1" in L14/L15** is one roll step of ``rotate_step_deg``, always in the same sense (a
+  monotone search of the tip's roll).
+* **Flag_on_Path_Last** is never assigned in the listing; it is set to ``M(L())`` after every
+  L11 test (forward phase only): L14 is the first forward after a backward-and-rotate.
+* **c** is drawn uniformly in [``c_min_mm``, ``c_max_mm``] for every L13/L14/L15 command.
+* A loop without a usable estimate (tip not found, registration failed) holds: ``(0, 0)``, and
+  the state does not change (the pilot decides on further safe reactions).
+
+Subclasses (vp3d-plus) change motion intensities through the ``_..._mm`` / ``_rotate_deg`` hooks
+and keep the state machine.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vp3d.strategy.base import Command, Observation
+from vp3d.tree import VesselTree
+
+__all__ = ["BackwardForwardParams", "BackwardForward", "StrategyState"]
+
+
+@dataclass(frozen=True)
+class BackwardForwardParams:
+    """Parameters of Algorithm 1 (the paper gives only c in [8, 12] mm; the rest are ours).
+
+    ``w_th``: consecutive off-path loops tolerated before the path is redone (L8);
+    ``r_th_mm``: reach radius (L2); ``c_min_mm``/``c_max_mm``: range of the random step c;
+    ``backward_mm``: the constant step of L5/L6; ``rotate_step_deg``: one roll step ("1" in
+    L14/L15; 30 degrees as the ground-truth oracle's step); ``on_path_tol_mm``: M(.)'s distance
+    to the path's centerline (the lifted tip lies on a centerline, so 2 mm tells a wrong branch
+    after a few mm); ``stall_mm``: a backward command that moved the tip less than this has hit
+    the insertion limit; ``literal_replan``: fall through L10 to L11 as printed.
+    """
+
+    w_th: int = 3
+    r_th_mm: float = 5.0
+    c_min_mm: float = 8.0
+    c_max_mm: float = 12.0
+    backward_mm: float = 10.0
+    rotate_step_deg: float = 30.0
+    on_path_tol_mm: float = 2.0
+    stall_mm: float = 1.0
+    literal_replan: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("r_th_mm", "c_min_mm", "c_max_mm", "backward_mm", "rotate_step_deg",
+                     "on_path_tol_mm", "stall_mm"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"{type(self).__name__}.{name} must be finite and >= 0, "
+                                 f"got {value}")
+        if self.w_th < 0:
+            raise ValueError(f"{type(self).__name__}.w_th must be >= 0, got {self.w_th}")
+        if self.c_max_mm < self.c_min_mm:
+            raise ValueError(f"{type(self).__name__}.c_max_mm must be >= c_min_mm")
+
+
+@dataclass(frozen=True, eq=False)
+class StrategyState:
+    """A snapshot of Algorithm 1's state (for logs and tests). ``path`` is None before the
+    first usable loop; ``replan_pending``: L7's replan waits for the next estimate."""
+
+    flag_back: bool
+    flag_on_path_last: bool
+    w: int
+    path: NDArray[np.int64] | None
+    replan_pending: bool
+
+
+class BackwardForward:
+    """Algorithm 1 of the paper (see the module docstring for the listing and our choices).
+
+    ``reset(tree, target_node, rng)`` once per episode, then ``step(obs)`` once per loop; the
+    answer is ``done`` once the estimated tip is within ``r_th_mm`` of the target point.
+    """
+
+    name = "vp3d"
+
+    def __init__(self, params: BackwardForwardParams | None = None):
+        self.params = params if params is not None else BackwardForwardParams()
+        self._tree: VesselTree | None = None
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, tree: VesselTree, target_node: int, rng: np.random.Generator, *,
+              target_mm: ArrayLike | None = None) -> None:
+        """Start an episode toward ``target_node`` (point ``target_mm``, default the node's);
+        L1: both flags True, w = 0, no path until the first usable estimate (p_s)."""
+        target_node = int(target_node)
+        if not 0 <= target_node < len(tree):
+            raise ValueError(f"target_node={target_node} outside [0, {len(tree) - 1}]")
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError("rng must be a numpy.random.Generator")
+        point = tree.points_mm[target_node] if target_mm is None else np.asarray(target_mm, float)
+        if point.shape != (3,) or not np.isfinite(point).all():
+            raise ValueError(f"target_mm must be 3 finite numbers, got {target_mm!r}")
+        self._tree, self._rng = tree, rng
+        self.target_node, self.target_mm = target_node, point.copy()
+        self._flag_back, self._flag_on_path_last, self._w = True, True, 0   # L1
+        self._path: NDArray[np.int64] | None = None
+        self._replan_pending = False
+        self._last_tip_mm: NDArray[np.float64] | None = None
+        self._last_was_l5 = False
+
+    @property
+    def state(self) -> StrategyState:
+        """The current state of the state machine."""
+        self._require_reset()
+        return StrategyState(self._flag_back, self._flag_on_path_last, self._w,
+                             None if self._path is None else self._path.copy(),
+                             self._replan_pending)
+
+    @property
+    def path(self) -> NDArray[np.int64] | None:
+        """The planned node path (tip to target) or None before the first usable loop."""
+        return None if self._path is None else self._path.copy()
+
+    # ------------------------------------------------------------------ the loop
+    def step(self, obs: Observation) -> Command:
+        """One loop of Algorithm 1 for the estimate ``obs``."""
+        tree = self._require_reset()
+        if not obs.usable:
+            why = "tip not found" if not obs.tip_found else "registration failed"
+            return Command(0.0, 0.0, rule=f"hold: {why}")
+        if not 0 <= obs.tip_node < len(tree):
+            raise ValueError(f"Observation.tip_node={obs.tip_node} outside [0, {len(tree) - 1}]")
+        if self._path is None or self._replan_pending:   # p_s (L1), or L7 after the command
+            self._plan(obs)
+            self._replan_pending = False
+        if float(np.linalg.norm(obs.tip_mm - self.target_mm)) <= self.params.r_th_mm:
+            cmd = Command(0.0, 0.0, done=True, rule="L2 reached")
+        elif self._flag_back:
+            cmd = self._backward_phase(obs)
+        else:
+            cmd = self._forward_phase(obs)
+        self._last_was_l5 = cmd.rule.endswith("L5 backward")
+        self._last_tip_mm = obs.tip_mm
+        self._after_command(obs, cmd)
+        return cmd
+
+    def _backward_phase(self, obs: Observation) -> Command:
+        """L4-L7."""
+        p = self.params
+        stalled = (self._last_was_l5 and self._last_tip_mm is not None and float(
+            np.linalg.norm(obs.tip_mm - self._last_tip_mm)) < p.stall_mm)
+        if not stalled and self._backward_on_path(obs):                            # L4
+            return Command(-self._backward_mm(obs), 0.0, rule="L5 backward")
+        self._flag_back, self._replan_pending = False, True                        # L7
+        return Command(self._leave_backward_mm(obs), 0.0,
+                       rule="L6 forward (backward stalled)" if stalled else "L6 forward")
+
+    def _forward_phase(self, obs: Observation) -> Command:
+        """L8-L15."""
+        p = self.params
+        prefix = ""
+        if self._w > p.w_th:                                                       # L8
+            self._plan(obs)                                                        # L9
+            self._w, self._flag_back = 0, True                                     # L9-L10
+            if not p.literal_replan:
+                cmd = self._backward_phase(obs)
+                return Command(cmd.translate_mm, cmd.rotate_deg, rule=f"L9-10 replan, {cmd.rule}")
+            prefix = "L9-10 replan, "
+        on = self._on_path(obs)                                                    # L11
+        if on:
+            self._w = 0                                                            # L12
+            if self._flag_on_path_last:
+                cmd = Command(self._advance_mm(obs), self._rotate_deg(obs, "L13"),
+                              rule=prefix + "L13 forward")
+            else:
+                cmd = Command(self._advance_mm(obs), self._rotate_deg(obs, "L14"),
+                              rule=prefix + "L14 forward and rotate")
+        else:
+            cmd = Command(-self._retreat_mm(obs), self._rotate_deg(obs, "L15"),
+                          rule=prefix + "L15 backward and rotate")
+            self._w += 1
+        self._flag_on_path_last = on
+        return cmd
+
+    # ------------------------------------------------------------------ pieces
+    def _require_reset(self) -> VesselTree:
+        if self._tree is None:
+            raise RuntimeError(f"{type(self).__name__}.reset() must be called before step()")
+        return self._tree
+
+    def _plan(self, obs: Observation) -> None:
+        """Plan the path from the estimated tip's node to the target node."""
+        self._path = self._tree.path(obs.tip_node, self.target_node)  # type: ignore[union-attr]
+
+    def _on_path(self, obs: Observation) -> bool:
+        """The paper's M(L())."""
+        return bool(self._tree.on_path(obs.tip_mm, self._path,  # type: ignore[union-attr]
+                                       self.params.on_path_tol_mm))
+
+    def _c_mm(self) -> float:
+        return float(self._rng.uniform(self.params.c_min_mm, self.params.c_max_mm))
+
+    # Motion hooks: the paper's fixed intensities (vp3d-plus overrides them).
+    def _backward_on_path(self, obs: Observation) -> bool:
+        """The L4 test."""
+        return self._on_path(obs)
+
+    def _backward_mm(self, obs: Observation) -> float:
+        """L5's retraction (> 0)."""
+        return self.params.backward_mm
+
+    def _leave_backward_mm(self, obs: Observation) -> float:
+        """L6's advance."""
+        return self.params.backward_mm
+
+    def _advance_mm(self, obs: Observation) -> float:
+        """c of L13/L14."""
+        return self._c_mm()
+
+    def _retreat_mm(self, obs: Observation) -> float:
+        """c of L15 (> 0; sent negated)."""
+        return self._c_mm()
+
+    def _rotate_deg(self, obs: Observation, rule: str) -> float:
+        """The roll of L13 (``rule="L13"``: 0) and the "1" of L14 and L15."""
+        return 0.0 if rule == "L13" else self.params.rotate_step_deg
+
+    def _after_command(self, obs: Observation, cmd: Command) -> None:
+        """Called with every issued command (bookkeeping for subclasses)."""
