@@ -99,4 +99,21 @@ def machine_info() -> dict[str, str | int]:
             "numpy": np.__version__, "scipy": scipy.__version__}
 
 
-BENCHMARKS: dict[str, Callable[[], Metrics]] = {"planning": bench_planning}
+def _lazy(module: str, name: str) -> Callable[[], Metrics]:
+    """A benchmark whose module is imported only when it runs (torch, skimage are slow)."""
+    def run() -> Metrics:
+        import importlib
+
+        return getattr(importlib.import_module(module), name)()
+    run.__name__ = name
+    return run
+
+
+BENCHMARKS: dict[str, Callable[[], Metrics]] = {
+    "planning": bench_planning,
+    "mapping": _lazy("vp3d.perception.mapping_bench", "bench_mapping"),
+    "seg2d": _lazy("vp3d.perception.classic_bench", "bench_classic"),
+    "guidewire": _lazy("vp3d.perception.guidewire_bench", "bench_guidewire"),
+    "registration": _lazy("vp3d.registration.bench", "bench_registration"),
+    "strategy": _lazy("vp3d.strategy", "bench_strategy"),
+}

@@ -26,15 +26,19 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vp3d.cli import perf_cmd, phantom_cmd
+    from vp3d.cli import bench_cmd, navigate_cmd, perf_cmd, phantom_cmd, serve_sim, train_seg_cmd
 
     parser = _Parser(prog="vp3d", description=(
         "VascularPilot3D in simulation: phantoms, navigation, benchmark."))
     parser.add_argument("--version", action="version", version=f"vp3d {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
+    bench_cmd.register(sub)
+    navigate_cmd.register(sub)
     phantom_cmd.register(sub)
+    serve_sim.register(sub)
     perf_cmd.register(sub)
+    train_seg_cmd.register(sub)
     return parser
 
 

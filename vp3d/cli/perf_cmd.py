@@ -9,13 +9,24 @@ from vp3d.errors import InputError
 from vp3d.jsonfile import write_text_atomic
 
 
+def _lazy(module: str, name: str):
+    def run():
+        import importlib
+
+        return getattr(importlib.import_module(module), name)()
+    return run
+
+
 def _run(args: argparse.Namespace) -> int:
-    from vp3d.cli.sim_bench import bench_sim
     from vp3d.perf import BENCHMARKS as CORE
     from vp3d.perf import machine_info
 
-    # The core benchmarks, then the simulator's (which only the composition root may import).
-    benchmarks = {**CORE, "sim": bench_sim}
+    # The core benchmarks, then those that need the simulator (only the composition root may
+    # import it).
+    benchmarks = {**CORE, "sim": _lazy("vp3d.cli.sim_bench", "bench_sim"),
+                  "env": _lazy("vp3d.envs.bench", "bench_env"),
+                  "ros": _lazy("vp3d.cli.serve_sim", "bench_ros"),
+                  "loop": _lazy("vp3d.cli.loop_bench", "bench_loop")}
     names = list(benchmarks) if not args.only else args.only.split(",")
     unknown = [n for n in names if n not in benchmarks]
     if unknown:
@@ -41,6 +52,7 @@ def _run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("perf", help="per-module latency and simulator speed")
     p.add_argument("--json", help="also write {'metrics': ..., 'machine': ...} to this file")
-    p.add_argument("--only", help="comma-separated benchmark names (planning, sim); the sim "
+    p.add_argument("--only", help="comma-separated benchmark names (planning, mapping, seg2d, "
+                   "guidewire, registration, strategy, sim, env, ros, loop); the sim "
                    "sizes come from VP3D_PERF_SIM_COMMANDS and VP3D_PERF_SIM_FRAMES")
     p.set_defaults(run=_run)

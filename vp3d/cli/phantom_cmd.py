@@ -12,10 +12,33 @@ DEFAULT = "default"
 
 
 def resolve_phantom(spec: str) -> Phantom:
-    """``default`` (the embedded five-task phantom) or a phantom folder."""
+    """``default`` (the embedded five-task phantom), ``variant:SEED`` (a procedural variant:
+    its parameters drawn by ``random_params`` from SEED, as ``phantom generate`` does) or a
+    phantom folder."""
     from vp3d.phantoms import default_phantom, load_phantom
 
-    return default_phantom() if spec == DEFAULT else load_phantom(spec)
+    if spec == DEFAULT:
+        return default_phantom()
+    if spec.startswith(VARIANT):
+        return _variant(spec)
+    return load_phantom(spec)
+
+
+VARIANT = "variant:"
+
+
+def _variant(spec: str) -> Phantom:
+    import numpy as np
+
+    from vp3d.phantoms.anatomy import random_params
+    from vp3d.phantoms.default import generate_phantom
+
+    try:
+        seed = int(spec[len(VARIANT):])
+    except ValueError:
+        raise InputError(f"expected variant:SEED with an integer seed, got {spec!r}",
+                         field="--phantom") from None
+    return generate_phantom(random_params(np.random.default_rng(seed)), seed)
 
 
 def _parse_entry(text: str | None) -> str | list[float] | None:

@@ -1,0 +1,74 @@
+"""The VascularPilot3D loop: composition, safe reactions, and one navigation in the kinematic
+fake world (with the renderer's wire mask standing in for the SA-UNet, so the test does not
+depend on the trained weights)."""
+
+import numpy as np
+import pytest
+
+from vp3d.cli.harness import HarnessConfig, advance_into_view, make_world, run_episode
+from vp3d.cli.registry import pilot_strategy
+from vp3d.interfaces import Frame
+from vp3d.methods import Briefing
+from vp3d.pilot import Pilot, PilotParams
+from vp3d.strategy import BackwardForward
+
+
+class TruthMask:
+    """Test stand-in for the guidewire segmenter: the renderer's own wire mask."""
+
+    def __init__(self, world):
+        self.world = world
+
+    def segment(self, image, roi_center_px=None):
+        return self.world.last_rendered.wire_mask
+
+
+class NoWire:
+    def segment(self, image, roi_center_px=None):
+        return np.zeros(image.shape, bool)
+
+
+def _briefing(phantom, task, camera):
+    return Briefing(tree=phantom.tree, camera=camera,
+                    target_mm=phantom.target_mm(phantom.task(task).target),
+                    target_name=phantom.task(task).target, r_th_mm=5.0, max_loops=50)
+
+
+def test_pilot_reaches_task_1_in_the_kinematic_world(phantom):
+    world = make_world(phantom, 1, 0, "kinematic")
+    pilot = Pilot(pilot_strategy("vp3d"), seed=0, segmenter=TruthMask(world))
+    rec = run_episode(phantom, 1, phantom.task(1).target, pilot, 0,
+                      HarnessConfig(world="kinematic", max_loops=80), world=world)
+    assert rec.success and rec.stop_reason == "reached"
+    est = [(np.array(e), np.array(t)) for e, t in zip(rec.estimated_tip_mm, rec.truth_tip_mm)
+           if e is not None]
+    errors = [np.linalg.norm(e - t) for e, t in est]
+    assert np.median(errors) < 3.0           # the lifted tip follows the true one
+    assert set(pilot.loop_log[0]) >= {"status", "registration_ok", "node", "rule"}
+
+
+def test_lost_tip_holds_then_pulls_back(phantom):
+    world = make_world(phantom, 1, 0, "kinematic")
+    pilot = Pilot(BackwardForward(), seed=0, segmenter=NoWire(),
+                  params=PilotParams(lost_hold=1, lost_retreat_mm=4.0))
+    pilot.reset(_briefing(phantom, 1, world.camera))
+    first, second = pilot.act(world.frame()), pilot.act(world.frame())
+    assert (first.translate_mm, first.rotate_deg) == (0.0, 0.0)
+    assert second.translate_mm == pytest.approx(-4.0) and second.estimated_tip_mm is None
+    assert set(first.timings_ms) == {"seg2d", "guidewire", "tracking", "registration",
+                                     "lifting", "strategy"}
+
+
+def test_registration_divergence_holds_once(phantom):
+    world = make_world(phantom, 1, 0, "kinematic")
+    advance_into_view(world, phantom, phantom.task(1).target, HarnessConfig(world="kinematic"))
+    world.frame()
+    blank = Frame(np.full((512, 512), 0.8, np.float32), world.camera, 0.0)
+    pilot = Pilot(BackwardForward(), seed=0, segmenter=TruthMask(world),
+                  params=PilotParams(diverged_hold=1))
+    pilot.reset(_briefing(phantom, 1, world.camera))
+    a = pilot.act(blank)     # no vessels, but the wire mask of the world is there
+    b = pilot.act(blank)
+    assert not pilot.loop_log[0]["registration_ok"] and a.translate_mm == 0.0
+    assert "registration" in pilot.loop_log[0]["rule"]
+    assert pilot.loop_log[1]["rule"] != pilot.loop_log[0]["rule"] or b.translate_mm != 0.0

@@ -1,0 +1,124 @@
+"""The methods the benchmark and ``vp3d navigate`` know by name, and a user's own.
+
+Built in: ``vp3d`` (VascularPilot3D, the paper's Algorithm 1), ``vp3d-plus`` (the adaptive
+variant), ``rl`` (the Behr-style RL baseline) and ``operator`` (the 2D operator model). Any other
+name must be ``package.module:factory`` where ``factory(seed) -> Method``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from vp3d.errors import InputError
+from vp3d.methods import Method, load_factory
+from vp3d.phantoms import Phantom
+from vp3d.tree import VesselTree
+
+__all__ = ["BUILTIN", "check_method", "make_method", "preop_map"]
+
+PILOTS = ("vp3d", "vp3d-plus")
+BASELINES = ("rl", "operator")
+BUILTIN = PILOTS + BASELINES
+
+
+@lru_cache(maxsize=1)
+def _segmenter():
+    """One guidewire segmenter per process (loading the weights is the slow part)."""
+    from vp3d.perception.guidewire import GuidewireSegmenter
+
+    return GuidewireSegmenter()
+
+
+def _baseline_factory(name: str):
+    try:
+        from vp3d.baselines import METHODS
+    except ImportError:
+        METHODS = {}
+    if name not in METHODS:
+        raise InputError(f"the {name!r} baseline is not available in this version",
+                         field="--methods")
+    return METHODS[name]
+
+
+def check_method(name: str) -> None:
+    """InputError naming ``--methods`` unless ``name`` can be made."""
+    if name in PILOTS:
+        return
+    if name in BASELINES:
+        _baseline_factory(name)
+        return
+    load_factory(name)
+
+
+# The pilot claims arrival when its estimate is this close: inside the harness's 5 mm, because
+# the estimate lies on the centerline while the true tip can be up to a radius off it.
+PILOT_REACH_MM = 3.0
+
+
+def pilot_strategy(name: str):
+    """Algorithm 1 ("vp3d") or vp3d-plus with the pilot's reach radius."""
+    from vp3d.strategy import BackwardForward, BackwardForwardParams, PlusParams, VP3DPlus
+
+    base = BackwardForwardParams(r_th_mm=PILOT_REACH_MM)
+    return BackwardForward(base) if name == "vp3d" else VP3DPlus(PlusParams(base=base))
+
+
+def make_method(name: str, seed: int) -> Method:
+    """A fresh method for one episode."""
+    if name in PILOTS:
+        from vp3d.pilot import Pilot
+
+        return Pilot(pilot_strategy(name), seed=seed, name=name, segmenter=_segmenter())
+    if name in BASELINES:
+        return _baseline_factory(name)(seed)
+    method = load_factory(name)(seed)
+    if not isinstance(method, Method):
+        raise InputError(f"{name!r} returned {type(method).__name__}, which lacks "
+                         "name/reset/act", field="--methods")
+    return method
+
+
+_MAPS: dict[str, VesselTree] = {}
+
+
+def preop_map(phantom: Phantom, method: str) -> VesselTree:
+    """The pre-operative map every method plans on, as a real system has it: the phantom's CTA
+    (:func:`vp3d.phantoms.cta.synthetic_cta`, seed 0) through the mapping module
+    (:func:`vp3d.perception.mapping.map_cta`: segmentation, skeleton, tree rooted at the
+    entry), never the phantom's own centerlines. Cached per process and on disk (``VP3D_CACHE``
+    or ``~/.cache/vp3d``) by the phantom's content, so a benchmark maps each phantom once."""
+    import hashlib
+    import json
+    import os
+    from pathlib import Path
+
+    import numpy as np
+
+    tree = phantom.tree
+    digest = hashlib.sha1(b"preop-map-v1")
+    for arr in (tree.points_mm, tree.parents, tree.radii_mm, phantom.entry.point_mm):
+        digest.update(np.ascontiguousarray(arr).tobytes())
+    key = digest.hexdigest()[:16]
+    if key in _MAPS:
+        return _MAPS[key]
+    root = Path(os.environ.get("VP3D_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "vp3d"))
+    path = root / f"preop-map-{key}.json"
+    if path.exists():
+        data = json.loads(path.read_text())
+        mapped = VesselTree.from_arrays(np.array(data["points_mm"]), np.array(data["parents"]),
+                                        np.array(data["radii_mm"]))
+    else:
+        from vp3d.perception.mapping import map_cta
+        from vp3d.phantoms.cta import synthetic_cta
+
+        volume, affine = synthetic_cta(tree, seed=0)
+        mapped = map_cta(volume, affine, phantom.entry.point_mm)
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"points_mm": mapped.points_mm.round(4).tolist(),
+                                   "parents": mapped.parents.tolist(),
+                                   "radii_mm": mapped.radii_mm.round(4).tolist()}))
+        tmp.replace(path)
+    _MAPS[key] = mapped
+    return mapped
