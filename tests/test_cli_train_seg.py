@@ -14,6 +14,7 @@ TINY = DatasetParams(episodes_per_phantom=1, approach_commands=30, record_comman
                      record_every=2, frames_per_view=2, views_per_episode=1, min_wire_px=10)
 
 
+@pytest.mark.slow   # renders, trains and resumes: about a minute of CPU
 def test_tiny_run_end_to_end(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(dataset, "generate_dataset",
                         partial(dataset.generate_dataset, params=TINY))

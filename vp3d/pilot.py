@@ -6,10 +6,11 @@ registration of the pre-operative tree to the 2D centerline, warm-started from t
 topology-constrained lifting of the 2D tip onto the tree; the strategy (Algorithm 1 or
 vp3d-plus) plans on the tree and answers one command.
 
-Safe reactions: tip not found -> pull back a little and re-acquire (after ``lost_hold`` loops
-of holding); registration diverged -> hold (at most ``diverged_hold`` loops in a row), keep the
-last good registration (the C-arm calibration until there is one), and re-register from it
-next loop. The pilot gets only a :class:`~vp3d.methods.Briefing` and
+Safe reactions: tip not found -> after ``lost_hold`` loops of holding, undo the last
+translation a little (a tip retracted out of the view is advanced back, one pushed out of sight
+is pulled back) and re-acquire; registration diverged -> hold (at most ``diverged_hold`` loops
+in a row), keep the last good registration (the C-arm calibration until there is one), and
+re-register from it next loop. The pilot gets only a :class:`~vp3d.methods.Briefing` and
 frames: no ground truth.
 """
 
@@ -29,6 +30,7 @@ from vp3d.perception.guidewire import roi_box
 from vp3d.perception.tracking import TipTracker, TrackerParams
 from vp3d.perception.vessels2d import VesselParams, segment_vessels
 from vp3d.registration import register
+from vp3d.registration.params import RegistrationParams
 from vp3d.strategy import Observation, Strategy
 
 __all__ = ["PilotParams", "Pilot"]
@@ -43,7 +45,10 @@ class PilotParams:
     ``register_every``: re-register every k-th loop (1: every loop); ``diverged_hold``: loops
     to hold while registration diverges before going on with the last good pose;
     ``border_px``: a tracked end this close to the image border is not taken for the tip (the
-    tip has left the field of view: treated as lost)."""
+    tip has left the field of view: treated as lost); ``wide_roi_px``: the region searched
+    around the last tip when the tip is not where the map predicted (0: go to the whole frame);
+    ``registration``: the registration's parameters (the paper's, with a divergence threshold
+    measured on rendered frames)."""
 
     nonrigid: bool = False
     max_travel_mm: float = 25.0
@@ -53,8 +58,15 @@ class PilotParams:
     register_every: int = 1
     diverged_hold: int = 1
     border_px: float = 4.0
+    wide_roi_px: int = 192
+    # With the 2D centerline from real frames, vessels that overlap in the image merge and thin
+    # ones vanish: at the true pose only 47-72 % of the projected nodes of the five task views
+    # lie within 3 px of it (measured on rendered frames), so the divergence test asks for 40 %.
+    registration: RegistrationParams = RegistrationParams(min_inlier_ratio=0.4)
 
     def __post_init__(self) -> None:
+        if self.wide_roi_px % 8 or self.wide_roi_px < 0:
+            raise ValueError("PilotParams.wide_roi_px must be a multiple of 8 (0: off)")
         if not (self.max_travel_mm > 0 and self.lost_retreat_mm >= 0 and self.lost_hold >= 0
                 and self.history >= 0 and self.register_every >= 1):
             raise ValueError("PilotParams: need max_travel_mm > 0, lost_retreat_mm >= 0, "
@@ -131,7 +143,8 @@ class Pilot:
         self._lost = 0
         self._loop = 0
         self._predicted_px = None
-        self.full_frames = 0
+        self._last_translate_mm = 0.0
+        self.full_frames = self.wide_frames = 0
         self.loop_log = []
 
     def act(self, frame: Frame) -> Action:
@@ -175,6 +188,20 @@ class Pilot:
         timer.lap("guidewire")
         before = copy.deepcopy(self.tracker)
         estimate = self.tracker.update(mask)
+        wide = self.params.wide_roi_px
+        if (estimate.tip_px is None or _on_box_edge(estimate.tip_px, boxes, image.shape)) \
+                and wide and hasattr(self.segmenter, "probability"):
+            # The tip went elsewhere than predicted (a wrong branch, a jump): a wide region
+            # around the last tip first, a small fraction of the whole frame's cost.
+            box = roi_box(centres[-1], wide, image.shape)
+            y0, x0, y1, x1 = box
+            mask = np.zeros(image.shape, bool)
+            mask[y0:y1, x0:x1] = (self.segmenter.probability(image[y0:y1, x0:x1])
+                                  > self.segmenter.threshold)
+            self.tracker = copy.deepcopy(before)
+            estimate = self.tracker.update(mask)
+            boxes = [box]
+            self.wide_frames += 1
         if estimate.tip_px is None or _on_box_edge(estimate.tip_px, boxes, image.shape):
             self.tracker = before
             estimate = self.tracker.update(self.segmenter.segment(image, roi_center_px=None))
@@ -214,7 +241,8 @@ class Pilot:
             result = register(self._points, self.briefing.tree.parents, vessels.centerline_px,
                               frame.camera, init=self._transform,
                               nonrigid=self.params.nonrigid, weights_px=vessels.confidence,
-                              init_displacements_mm=self._displacements)
+                              init_displacements_mm=self._displacements,
+                              params=self.params.registration)
         if result is None or not result.converged:
             self._diverged += 1
             return False
@@ -249,8 +277,15 @@ class Pilot:
 
         if not obs.tip_found:
             self._lost += 1
-            if self._lost > self.params.lost_hold:
-                return Command(-self.params.lost_retreat_mm, 0.0, rule="tip lost: pull back")
-            return Command(0.0, 0.0, rule="tip lost: hold")
+            if self._lost <= self.params.lost_hold:
+                return Command(0.0, 0.0, rule="tip lost: hold")
+            # Undo the motion that lost it: a tip pulled out of the view comes back with an
+            # advance, one pushed out of sight (or hidden) with a pull-back.
+            if self._last_translate_mm < 0:
+                return Command(self.params.lost_retreat_mm, 0.0, rule="tip lost: advance back")
+            return Command(-self.params.lost_retreat_mm, 0.0, rule="tip lost: pull back")
         self._lost = 0
-        return self.strategy.step(obs)
+        command = self.strategy.step(obs)
+        if command.translate_mm:
+            self._last_translate_mm = command.translate_mm
+        return command

@@ -15,6 +15,7 @@ def frames():
     return generate_dataset(2, 1, seed=3, params=SMALL)
 
 
+@pytest.mark.slow   # renders simulator episodes (about a minute of CPU)
 def test_deterministic_for_a_seed(frames):
     again = generate_dataset(2, 1, seed=3, params=SMALL)
     assert np.array_equal(frames.images, again.images)
@@ -23,6 +24,7 @@ def test_deterministic_for_a_seed(frames):
     assert frames.info == again.info
 
 
+@pytest.mark.slow   # renders simulator episodes (about a minute of CPU)
 def test_frames_are_labelled(frames):
     assert frames.images.shape == (2, 512, 512) and frames.wire_masks.shape == (2, 512, 512)
     assert frames.images.dtype == np.float16 and frames.wire_masks.dtype == bool
@@ -37,12 +39,14 @@ def test_frames_are_labelled(frames):
         assert image[mask].astype(float).mean() < image[~mask].astype(float).mean()
 
 
+@pytest.mark.slow   # renders simulator episodes (about a minute of CPU)
 def test_validation_seeds_are_odd_and_views_jittered(frames):
     for episode in frames.info:
         assert episode["sim_seed"] % 2 == 1
         assert episode["views"][0]["carm"]["isocenter_mm"] != [0.0, 0.0, 0.0]
 
 
+@pytest.mark.slow   # renders simulator episodes (about a minute of CPU)
 def test_save_load_round_trip(frames, tmp_path):
     path = save_dataset(tmp_path / "d.npz", frames)
     back = load_dataset(path)

@@ -43,7 +43,7 @@ class HarnessConfig:
     world: str = "sim"
     r_th_mm: float = 5.0
     max_loops: int = 200
-    view_margin_px: float = 40.0
+    view_margin_px: float = 100.0
     max_setup_commands: int = 150
 
     def __post_init__(self) -> None:

@@ -26,7 +26,8 @@ def _run(args: argparse.Namespace) -> int:
     benchmarks = {**CORE, "sim": _lazy("vp3d.cli.sim_bench", "bench_sim"),
                   "env": _lazy("vp3d.envs.bench", "bench_env"),
                   "ros": _lazy("vp3d.cli.serve_sim", "bench_ros"),
-                  "loop": _lazy("vp3d.cli.loop_bench", "bench_loop")}
+                  "loop": _lazy("vp3d.cli.loop_bench", "bench_loop"),
+                  "operator": _lazy("vp3d.baselines.operator", "bench_operator")}
     names = list(benchmarks) if not args.only else args.only.split(",")
     unknown = [n for n in names if n not in benchmarks]
     if unknown:
@@ -53,6 +54,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("perf", help="per-module latency and simulator speed")
     p.add_argument("--json", help="also write {'metrics': ..., 'machine': ...} to this file")
     p.add_argument("--only", help="comma-separated benchmark names (planning, mapping, seg2d, "
-                   "guidewire, registration, strategy, sim, env, ros, loop); the sim "
+                   "guidewire, registration, strategy, sim, env, ros, loop, operator); the sim "
                    "sizes come from VP3D_PERF_SIM_COMMANDS and VP3D_PERF_SIM_FRAMES")
     p.set_defaults(run=_run)
