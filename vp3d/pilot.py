@@ -40,8 +40,9 @@ __all__ = ["PilotParams", "Pilot"]
 class PilotParams:
     """``nonrigid``: also solve the per-point deformation; ``max_travel_mm``: how far along the
     tree the tip may have moved in one loop (the lifting's topology constraint);
-    ``lost_hold``: loops to hold still while the tip is lost before pulling back
-    ``lost_retreat_mm``; ``history``: earlier tip estimates passed to the strategy;
+    ``lost_hold``: loops to hold still while the tip is lost before searching for it in steps
+    of ``lost_retreat_mm``, at most ``lost_search_mm`` each way; ``history``: earlier tip
+    estimates passed to the strategy;
     ``register_every``: re-register every k-th loop (1: every loop); ``diverged_hold``: loops
     to hold while registration diverges before going on with the last good pose;
     ``border_px``: a tracked end this close to the image border is not taken for the tip (the
@@ -54,6 +55,7 @@ class PilotParams:
     max_travel_mm: float = 25.0
     lost_hold: int = 1
     lost_retreat_mm: float = 4.0
+    lost_search_mm: float = 16.0
     history: int = 8
     register_every: int = 1
     diverged_hold: int = 1
@@ -144,6 +146,7 @@ class Pilot:
         self._loop = 0
         self._predicted_px = None
         self._last_translate_mm = 0.0
+        self._search_mm, self._search_turns, self._search_dir = 0.0, 0, -1.0
         self.full_frames = self.wide_frames = 0
         self.loop_log = []
 
@@ -272,6 +275,25 @@ class Pilot:
                           registration_ok=ok, tip_history_mm=history)
         return obs, tuple(float(x) for x in tip)
 
+    def _search(self):
+        """A bounded search for a lost tip: first undo the motion that lost it (a tip pulled
+        out of the view comes back with an advance, one pushed out of sight with a pull-back),
+        ``lost_retreat_mm`` per loop; after ``lost_search_mm`` turn the other way, at most
+        twice; then hold (never drive the wire far blind)."""
+        from vp3d.strategy import Command
+
+        p = self.params
+        if self._search_turns > 2:
+            return Command(0.0, 0.0, rule="tip lost: hold (search over)")
+        if self._search_mm == 0.0 and self._search_turns == 0:
+            self._search_dir = 1.0 if self._last_translate_mm < 0 else -1.0
+        if self._search_mm >= p.lost_search_mm * (2 if self._search_turns else 1):
+            self._search_dir, self._search_mm = -self._search_dir, 0.0
+            self._search_turns += 1
+        self._search_mm += p.lost_retreat_mm
+        rule = "tip lost: advance back" if self._search_dir > 0 else "tip lost: pull back"
+        return Command(self._search_dir * p.lost_retreat_mm, 0.0, rule=rule)
+
     def _decide(self, obs: Observation):
         from vp3d.strategy import Command
 
@@ -279,12 +301,8 @@ class Pilot:
             self._lost += 1
             if self._lost <= self.params.lost_hold:
                 return Command(0.0, 0.0, rule="tip lost: hold")
-            # Undo the motion that lost it: a tip pulled out of the view comes back with an
-            # advance, one pushed out of sight (or hidden) with a pull-back.
-            if self._last_translate_mm < 0:
-                return Command(self.params.lost_retreat_mm, 0.0, rule="tip lost: advance back")
-            return Command(-self.params.lost_retreat_mm, 0.0, rule="tip lost: pull back")
-        self._lost = 0
+            return self._search()
+        self._lost, self._search_mm, self._search_turns = 0, 0.0, 0
         command = self.strategy.step(obs)
         if command.translate_mm:
             self._last_translate_mm = command.translate_mm

@@ -26,7 +26,15 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from vp3d.cli import bench_cmd, navigate_cmd, perf_cmd, phantom_cmd, serve_sim, train_seg_cmd
+    from vp3d.cli import (
+        bench_cmd,
+        navigate_cmd,
+        perf_cmd,
+        phantom_cmd,
+        serve_sim,
+        train_rl_cmd,
+        train_seg_cmd,
+    )
 
     parser = _Parser(prog="vp3d", description=(
         "VascularPilot3D in simulation: phantoms, navigation, benchmark."))
@@ -39,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve_sim.register(sub)
     perf_cmd.register(sub)
     train_seg_cmd.register(sub)
+    train_rl_cmd.register(sub)
     return parser
 
 
