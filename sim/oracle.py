@@ -21,12 +21,16 @@ __all__ = ["OracleParams", "Oracle", "run_oracle", "OracleResult"]
 
 @dataclass(frozen=True)
 class OracleParams:
-    """``advance_mm`` per forward command (``fork_step_mm`` near a fork); ``retract_mm`` out
-    of a wrong branch; ``roll_deg`` per rotation command; ``aim_deg``: how far (in the vessel's
-    cross-section) the tip may point from the side where the route's branch leaves and still
-    push; ``look_ahead_mm``: how far into the branch that side is measured; ``bifurcation_mm``:
-    steer only this close to the next fork; ``reach_mm``: success radius; ``max_commands``: give
-    up after this many; ``rotate``: False never rolls (the tip-shape ablation)."""
+    """``advance_mm`` per forward command (``fork_step_mm`` near a fork and for the first
+    ``bifurcation_mm`` into a branch); ``retract_mm`` out of a wrong branch; ``roll_deg`` per
+    rotation command; ``aim_deg``: how far (in the vessel's cross-section) the tip may point
+    from the side that tells the route's branch from its closest sibling and still push;
+    ``look_ahead_mm``: how far into the branches that side is measured; ``bifurcation_mm``:
+    steer only this close to the next fork; ``back_off_mm``: out of a wrong branch, pull back
+    to this far before its fork before pushing again; ``route_tol_mm``: a tip this far outside
+    the route's lumen tubes still counts as on the route; ``reach_mm``: success radius;
+    ``max_commands``: give up after this many; ``rotate``: False never rolls (the tip-shape
+    ablation)."""
 
     advance_mm: float = 10.0
     fork_step_mm: float = 4.0
@@ -35,6 +39,8 @@ class OracleParams:
     aim_deg: float = 45.0
     look_ahead_mm: float = 12.0
     bifurcation_mm: float = 20.0
+    back_off_mm: float = 3.0
+    route_tol_mm: float = 0.5
     reach_mm: float = 5.0
     max_commands: int = 300
     rotate: bool = True
@@ -47,6 +53,7 @@ class OracleResult:
     final_error_mm: float
     tips_mm: NDArray[np.float64]
     max_force_n: float
+    peak_force_n: float = 0.0
 
 
 def _arc(tree: VesselTree, route: NDArray[np.int64]) -> NDArray[np.float64]:
@@ -65,7 +72,37 @@ class Oracle:
         self._index = {int(n): i for i, n in enumerate(self.route.tolist())}
         self._arc = _arc(tree, self.route)
         self._forks = self._arc[np.isin(self.route, tree.bifurcations)]
+        self._sides = {float(self._arc[i]): self._branch_side(int(n), int(self.route[i + 1]))
+                       for i, n in enumerate(self.route[:-1].tolist())
+                       if n in set(tree.bifurcations.tolist())}
         self._rolled = 0.0
+        self._skip_aim = 0
+        pts = tree.points_mm[self.route]
+        seg = np.diff(pts, axis=0)
+        self._seg = (pts[:-1], seg, np.maximum((seg * seg).sum(-1), 1e-12))
+        self._back_to: float | None = None
+
+    def _ahead(self, node: int, child: int) -> NDArray[np.float64]:
+        """Unit direction from ``node`` to the point ``look_ahead_mm`` down ``child``'s vessel
+        (following the first child at later forks)."""
+        pts, here, s = self.tree.points_mm, int(child), 0.0
+        s = float(np.linalg.norm(pts[here] - pts[node]))
+        while s < self.params.look_ahead_mm:
+            nxt = self.tree.children(here)
+            if len(nxt) == 0:
+                break
+            s += float(np.linalg.norm(pts[int(nxt[0])] - pts[here]))
+            here = int(nxt[0])
+        d = pts[here] - pts[node]
+        return d / max(float(np.linalg.norm(d)), 1e-9)
+
+    def _branch_side(self, fork: int, route_child: int) -> NDArray[np.float64]:
+        """The direction that tells the route's branch from its closest sibling at ``fork``:
+        their difference. A tip pointing that way picks the route's branch."""
+        want = self._ahead(fork, route_child)
+        others = [self._ahead(fork, int(c)) for c in self.tree.children(fork) if c != route_child]
+        closest = max(others, key=lambda d: float(np.dot(d, want)))
+        return want - closest
 
     def _point_at(self, s_mm: float) -> NDArray[np.float64]:
         i = int(np.clip(np.searchsorted(self._arc, s_mm), 0, len(self.route) - 1))
@@ -74,28 +111,55 @@ class Oracle:
     def act(self, tip_mm: NDArray[np.float64], tip_dir: NDArray[np.float64]) -> tuple[float, float]:
         """The next (translate_mm, rotate_deg) command."""
         p = self.params
-        node = int(self.tree.containing_node(tip_mm)[0])
-        if node not in self._index:
-            # Just past the route's fork in the parent vessel: aim at the ostium and pull back
-            # slowly, so the tip drops into it; deeper in a wrong branch: pull back.
+        s = self._route_arc(tip_mm)
+        if s is None:
+            # In a wrong branch near the route's fork: aim at the route's side and pull back
+            # slowly until the tip is back before the fork (a tip that overshot an ostium drops
+            # into it); deeper in a wrong branch: pull back fast.
             fork = self._nearest_fork(tip_mm)
             if fork is None:
                 self._rolled = 0.0
                 return -p.retract_mm, 0.0
+            self._back_to = fork - p.back_off_mm
             return self._aim_then(fork, tip_dir, -p.fork_step_mm)
-        s = self._arc[self._index[node]]
+        if self._back_to is not None:
+            if s > self._back_to:
+                return self._aim_then(self._back_to + p.back_off_mm, tip_dir, -p.fork_step_mm)
+            self._back_to = None
+        # The fork just passed (the tip may still hang at its ostium) unless the next step
+        # would cross the one after it: that one decides now.
         ahead = self._forks[self._forks > s - 3.0]
+        if len(ahead) > 1 and ahead[1] - s <= p.fork_step_mm:
+            ahead = ahead[1:]
         if len(ahead) == 0 or ahead[0] - s > p.bifurcation_mm:
             self._rolled = 0.0
+            behind = self._forks[self._forks <= s]
+            if len(behind) and s - behind[-1] < p.bifurcation_mm:
+                return p.fork_step_mm, 0.0  # just into a branch: push gently, it may prolapse
             return p.advance_mm, 0.0
         return self._aim_then(ahead[0], tip_dir, p.fork_step_mm)
 
+    def _route_arc(self, tip_mm: NDArray[np.float64]) -> float | None:
+        """Arc length along the route of a tip inside the route's lumen tubes (the deepest
+        one), else None. Unlike the tree's containing node, a tip in a branch's first
+        millimetres, still inside the wide parent, counts as on the route."""
+        pa, seg, len2 = self._seg
+        t = np.clip(((tip_mm - pa) * seg).sum(-1) / len2, 0.0, 1.0)
+        dist = np.linalg.norm(tip_mm - (pa + t[:, None] * seg), axis=-1)
+        r = self.tree.radii_mm[self.route]
+        c = dist - (r[:-1] * (1 - t) + r[1:] * t)
+        best = int(np.argmin(c))
+        if c[best] > self.params.route_tol_mm:
+            return None
+        return float(self._arc[best] + t[best] * (self._arc[best + 1] - self._arc[best]))
+
     def _nearest_fork(self, tip_mm: NDArray[np.float64]) -> float | None:
-        """Arc position of a route fork within ``bifurcation_mm`` of the tip, if any."""
-        for fork in self._forks:
-            if np.linalg.norm(self._point_at(fork) - tip_mm) < self.params.bifurcation_mm:
-                return float(fork)
-        return None
+        """Arc position of the route fork nearest the tip, if within ``bifurcation_mm``."""
+        if len(self._forks) == 0:
+            return None
+        dist = [float(np.linalg.norm(self._point_at(f) - tip_mm)) for f in self._forks]
+        k = int(np.argmin(dist))
+        return float(self._forks[k]) if dist[k] < self.params.bifurcation_mm else None
 
     def _aim_then(self, fork: float, tip_dir: NDArray[np.float64],
                   translate_mm: float) -> tuple[float, float]:
@@ -104,18 +168,22 @@ class Oracle:
         p = self.params
         axis = self._point_at(fork) - self._point_at(fork - 10.0)
         axis /= max(np.linalg.norm(axis), 1e-9)
-        want = self._point_at(fork + p.look_ahead_mm) - self._point_at(fork)
+        want = self._sides[fork]
         want_side = want - np.dot(want, axis) * axis
         tip_side = tip_dir - np.dot(tip_dir, axis) * axis
-        if np.linalg.norm(want_side) < 0.35 * np.linalg.norm(want) or not p.rotate:
-            self._rolled = 0.0  # the route runs on nearly straight: no need to aim
+        if np.linalg.norm(want_side) < 0.1 or not p.rotate:
+            self._rolled = 0.0  # the branches leave the same way: no side to aim at
             return translate_mm, 0.0
         cos = float(np.dot(want_side, tip_side)
                     / max(np.linalg.norm(want_side) * np.linalg.norm(tip_side), 1e-9))
         aimed = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) <= p.aim_deg
-        if not aimed and self._rolled < 360.0:
+        if not aimed and self._skip_aim == 0 and self._rolled < 360.0:
             self._rolled += p.roll_deg
             return 0.0, p.roll_deg
+        if not aimed and self._skip_aim == 0:
+            self._skip_aim = 3  # a full turn did not aim: move a few steps before trying again
+        else:
+            self._skip_aim = max(self._skip_aim - 1, 0)
         self._rolled = 0.0
         return translate_mm, 0.0
 
@@ -124,14 +192,16 @@ def run_oracle(sim: Simulator, target_mm: NDArray[np.float64],
                params: OracleParams = OracleParams()) -> OracleResult:
     """Drive ``sim`` with the oracle until the tip is within ``reach_mm`` of the target."""
     oracle = Oracle(sim.phantom.tree, target_mm, params)
-    tips, max_force = [sim.tip_mm], 0.0
+    tips, max_force, peak = [sim.tip_mm], 0.0, 0.0
     for k in range(params.max_commands):
         if np.linalg.norm(sim.tip_mm - oracle.target_mm) <= params.reach_mm:
             return OracleResult(True, k, float(np.linalg.norm(sim.tip_mm - oracle.target_mm)),
-                                np.array(tips), max_force)
+                                np.array(tips), max_force, peak)
         translate, rotate = oracle.act(sim.tip_mm, sim.tip_direction)
-        max_force = max(max_force, sim.command(translate, rotate).max_force_n)
+        result = sim.command(translate, rotate)
+        max_force = max(max_force, result.max_force_n)
+        peak = max(peak, getattr(result, "peak_force_n", 0.0))
         tips.append(sim.tip_mm)
     error = float(np.linalg.norm(sim.tip_mm - oracle.target_mm))
     return OracleResult(error <= params.reach_mm, params.max_commands, error, np.array(tips),
-                        max_force)
+                        max_force, peak)

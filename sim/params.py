@@ -83,12 +83,19 @@ class PhysicsParams:
     escape_mm: float = 2.0           # a wire point this far outside the lumen is a physics failure
     wall_margin_mm: float = 0.5      # contact margin of the wall: keeps the wire from tunnelling
     ccd_tip: bool = False            # swept-sphere continuous collision for the tip links
+    # Optional (off by default; did not help the oracle, see results/sim/oracle.md): the shaft
+    # lies off-centre in a wide vessel, the base shifted toward the side the tip bends to (away
+    # from it if negative) by up to |shaft_offset_mm|, keeping shaft_margin_mm from the wall.
+    shaft_offset_mm: float = 0.0
+    shaft_margin_mm: float = 2.0
+    steer_link: int = 4              # the base heads for the vessel holding this joint
 
     def __post_init__(self) -> None:
         _check(self, positive=("dt_s", "solver_iterations", "translate_speed_mm_s",
                                "rotate_speed_deg_s", "max_translate_mm", "max_rotate_deg",
                                "base_max_force", "escape_mm"),
-               non_negative=("wall_friction",))
+               non_negative=("wall_friction", "shaft_margin_mm",
+                             "steer_link"))
 
 
     def check_command(self, translate_mm: float, rotate_deg: float) -> None:

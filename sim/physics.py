@@ -193,6 +193,13 @@ class WirePhysics:
             per_link[contact[3]] = per_link.get(contact[3], 0.0) + contact[9]
         return max(per_link.values()) * NEWTON_PER_UNIT
 
+    def base_force_n(self) -> float:
+        """Magnitude of the force the robot's grip (the base constraint) applied in the last
+        step (N): the push and pull the wire transmits. PyBullet caps each translational row at
+        ``base_max_force``, so the magnitude is at most sqrt(3) times that."""
+        f = pb.getConstraintState(self._constraint, physicsClientId=self._client)
+        return float(np.linalg.norm(f[:3])) * NEWTON_PER_UNIT
+
     def joint_position_mm(self, i: int) -> Vec:
         """Position (mm) of joint ``i`` (0: at the base; i: the start of capsule i)."""
         state = pb.getLinkState(self._wire, 2 * i + 1, computeForwardKinematics=1,

@@ -36,24 +36,44 @@ Vec = NDArray[np.float64]
 START_DEPTH_MM = 6.0
 # How far the robot's grip may lead the wire's actual base before pushing stalls.
 MAX_LEAD_MM = 3.0
-# Every STEER_EVERY steps the base re-aims at the vessel holding joint STEER_LINK of the wire.
+# Pushing stalls while the last joint is this close to a vessel's closed end (beyond its radius).
+END_STALL_MM = 3.0
+# Every STEER_EVERY steps the base re-aims at the vessel holding joint PhysicsParams.steer_link.
 STEER_EVERY = 8
-STEER_LINK = 4
 
 
 class SimulationError(BackendError):
     """The physics failed (NaN, the wire left the lumen): the episode is a failure."""
 
 
+# The contact force metric is the median over this many consecutive steps (~21 ms): the Dantzig
+# solver resolves a fresh penetration with a one- or two-step impulse spike (seen up to 1e10 N)
+# that is no force the wire could sustain; a real contact lasts many steps and passes.
+FORCE_WINDOW_STEPS = 5
+
+
 @dataclass(frozen=True)
 class CommandResult:
-    """What one command did: steps taken, the largest wall contact force on one link (N), the
-    simulated time it took (s), and the insertion actually reached (mm; clamped at the limits)."""
+    """What one command did: steps taken, the largest wall contact force on one link (N;
+    sustained over ``FORCE_WINDOW_STEPS`` steps, see below), the simulated time it took (s),
+    and the insertion actually reached (mm; clamped at the limits). ``peak_force_n`` is the raw
+    one-step maximum (solver impulse spikes included: not a physical force) and
+    ``push_force_n`` the largest force the robot's grip applied to the wire (N)."""
 
     steps: int
     max_force_n: float
     duration_s: float
     insertion_mm: float
+    peak_force_n: float = 0.0
+    push_force_n: float = 0.0
+
+
+def _sustained_max(forces: NDArray[np.float64]) -> float:
+    """The largest force held over FORCE_WINDOW_STEPS consecutive steps (rolling median)."""
+    if len(forces) < FORCE_WINDOW_STEPS:
+        return float(np.median(forces))
+    windows = np.lib.stride_tricks.sliding_window_view(forces, FORCE_WINDOW_STEPS)
+    return float(np.median(windows, axis=1).max())
 
 
 def _cache_dir() -> Path:
@@ -103,6 +123,9 @@ class Simulator:
                                     quat_from_z(direction))
         self._initial_state = self._physics.save()
         self._max_insertion_mm = wire.length_mm - wire.dynamic_length_mm
+        leaves = phantom.tree.leaves
+        self._ends_mm = phantom.tree.points_mm[leaves]
+        self._end_radii_mm = phantom.tree.radii_mm[leaves]
         self.reset(seed)
 
     def _initial_chain(self) -> tuple[Vec, Vec]:
@@ -133,7 +156,9 @@ class Simulator:
         roll = float(rng_wire.uniform(0.0, 2 * math.pi))
         tree = self.phantom.tree
         ahead = int(tree.containing_node(self._start_position + 12.0 * self._start_direction)[0])
-        self._track = BaseTrack(tree.points_mm, tree.path(tree.root, ahead), START_DEPTH_MM)
+        p = self.physics_params
+        self._track = BaseTrack(tree.points_mm, tree.path(tree.root, ahead), START_DEPTH_MM,
+                                tree.radii_mm, p.shaft_offset_mm, p.shaft_margin_mm)
         self._motion_phase = rng_motion.uniform(0.0, 2 * math.pi, size=2)
         self.sim_time_s = 0.0
         self.last = CommandResult(0, 0.0, 0.0, 0.0)
@@ -155,19 +180,23 @@ class Simulator:
         p, track, phys = self.physics_params, self._track, self._physics
         n = p.steps_for(translate_mm, math.degrees(rotate_rad))
         ds, dphi = translate_mm / n, rotate_rad / n
-        max_force = 0.0
+        forces = np.zeros(n)
+        push = 0.0
         tree = self.phantom.tree
+        at_end = False
         for i in range(n):
+            if ds > 0 and i % STEER_EVERY == 0:
+                at_end = self._tip_at_vessel_end()
             if ds != 0 and i % STEER_EVERY == 0:
                 # Head for the vessel the wire occupies a few links ahead of its base.
-                ahead = phys.joint_position_mm(STEER_LINK)
+                ahead = phys.joint_position_mm(min(p.steer_link, self.wire_params.n_links - 1))
                 track.steer(tree.path(tree.root, int(tree.containing_node(ahead)[0])))
             if ds > 0:
                 step = min(ds, self._max_insertion_mm - track.insertion_mm)
                 # A jammed wire does not advance: the grip never runs more than MAX_LEAD_MM
                 # ahead of the wire's base (else it drags the wire through the wall).
                 lead = np.linalg.norm(track.position_mm - phys.joint_position_mm(0))
-                if step > 0 and lead < MAX_LEAD_MM:
+                if step > 0 and lead < MAX_LEAD_MM and not at_end:
                     track.move(step)
             elif ds < 0:
                 track.move(ds)
@@ -175,10 +204,20 @@ class Simulator:
                 track.roll(dphi)
                 phys.roll_material(dphi)
             phys.drive(track.position_mm, track.quat)
-            max_force = max(max_force, phys.step())
+            forces[i] = phys.step()
+            push = max(push, phys.base_force_n())
         phys.release()
-        return CommandResult(steps=n, max_force_n=max_force, duration_s=n * p.dt_s,
-                             insertion_mm=track.insertion_mm)
+        return CommandResult(steps=n, max_force_n=_sustained_max(forces), duration_s=n * p.dt_s,
+                             insertion_mm=track.insertion_mm, peak_force_n=float(forces.max()),
+                             push_force_n=push)
+
+    def _tip_at_vessel_end(self) -> bool:
+        """Is the tip at the closed end of a truncated vessel? The phantom's vessels stop where
+        real ones go on; pushing a wire into the mesh's end cap only pokes it through, so the
+        robot's push stalls there as at any jam."""
+        tip = self._physics.joint_position_mm(self.wire_params.n_links - 1)
+        d = np.linalg.norm(self._ends_mm - tip, axis=1)
+        return bool((d < self._end_radii_mm + END_STALL_MM).any())
 
     def _update_truth(self) -> None:
         chain = self._physics.chain_mm()

@@ -76,24 +76,48 @@ class BaseTrack:
     Orientation is parallel-transported along the path (no spurious twist), then rolled.
     """
 
-    def __init__(self, points_mm: Vec, path: NDArray[np.int64], start_mm: float):
+    def __init__(self, points_mm: Vec, path: NDArray[np.int64], start_mm: float,
+                 radii_mm: Vec | None = None, offset_mm: float = 0.0, margin_mm: float = 0.0):
         self._points = points_mm
+        self._radii = np.zeros(len(points_mm)) if radii_mm is None else np.asarray(radii_mm)
+        self._offset_mm, self._margin_mm = float(offset_mm), float(margin_mm)
         self._set_path(np.asarray(path, np.int64))
         self.arc_mm = float(start_mm)
         self._start_mm = float(start_mm)
         self.roll_rad = 0.0
-        self.position_mm = self._at(self.arc_mm)
         self._tangent = self._tangent_at(self.arc_mm)
         self._frame = quat_from_z(self._tangent)
+        self._place()
+
+    def _place(self) -> None:
+        """The base on the centerline, shifted toward the side the tip bends to (the material
+        -y axis) by ``offset_mm``, at most the local radius less ``margin_mm``."""
+        self.centerline_mm = self._at(self.arc_mm)
+        self.position_mm = self.centerline_mm
+        if self._offset_mm != 0:
+            r = float(np.interp(self.arc_mm, self._arc, self._path_radii))
+            shift = np.sign(self._offset_mm) * min(abs(self._offset_mm),
+                                                   max(r - self._margin_mm, 0.0))
+            if shift != 0:
+                x, y, z, w = self.quat
+                side = -np.array([2 * (x * y - z * w), 1 - 2 * (x * x + z * z),
+                                  2 * (y * z + x * w)])
+                self.position_mm = self.centerline_mm + shift * side
 
     def _set_path(self, path: NDArray[np.int64]) -> None:
         self.path = path
         pts = self._points[path]
+        self._path_points = pts
+        self._path_radii = self._radii[path]
         self._arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
 
     def _at(self, s: float) -> Vec:
-        pts = self._points[self.path]
-        return np.array([np.interp(s, self._arc, pts[:, k]) for k in range(3)])
+        arc, pts = self._arc, self._path_points
+        if len(arc) == 1:
+            return pts[0].copy()
+        i = int(np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(arc) - 2))
+        f = min(max((s - arc[i]) / max(arc[i + 1] - arc[i], 1e-12), 0.0), 1.0)
+        return pts[i] + f * (pts[i + 1] - pts[i])
 
     def _tangent_at(self, s: float, half_mm: float = 3.0) -> Vec:
         d = self._at(min(s + half_mm, self._arc[-1])) - self._at(max(s - half_mm, 0.0))
@@ -115,6 +139,7 @@ class BaseTrack:
 
     def roll(self, angle_rad: float) -> None:
         self.roll_rad += angle_rad
+        self._place()
 
     def steer(self, path: NDArray[np.int64]) -> None:
         """Follow ``path`` (from the root) if it runs through the base's position."""
@@ -129,11 +154,11 @@ class BaseTrack:
     def move(self, ds_mm: float) -> None:
         """Slide ``ds_mm`` along the path (negative: back), within [start, path end]."""
         self.arc_mm = float(np.clip(self.arc_mm + ds_mm, self._start_mm, self._arc[-1]))
-        self.position_mm = self._at(self.arc_mm)
         tangent = self._tangent_at(self.arc_mm)
         self._frame = quat_multiply(_min_rotation(self._tangent, tangent), self._frame)
         self._frame /= np.linalg.norm(self._frame)
         self._tangent = tangent
+        self._place()
 
     def trail_mm(self) -> Vec:
         """(K, 3) the proximal shaft: the centerline from the entry to the base."""

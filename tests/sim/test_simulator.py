@@ -136,3 +136,14 @@ def test_close_twice_is_safe(phantom):
     s = Simulator(phantom, task=1, seed=0)
     s.close()
     s.close()
+
+
+def test_force_metrics_are_bounded(phantom):
+    with Simulator(phantom, task=1, seed=0) as s:
+        results = [s.command(t, r) for t, r in random_commands(np.random.default_rng(3), 30)]
+    for r in results:
+        assert 0.0 <= r.max_force_n <= r.peak_force_n
+        # the grip cannot pull harder than its constraint's cap on each of x, y, z (sim units
+        # * 0.01 N), so the force vector is at most sqrt(3) times the cap
+        assert r.push_force_n <= s.physics_params.base_max_force * 0.01 * math.sqrt(3) * 1.001
+    assert any(r.max_force_n > 0 for r in results)
