@@ -63,6 +63,9 @@ class VideoWriter:
         if tip_px is not None:
             ax.plot(tip_px[0], tip_px[1], "o", ms=6, mfc="none", mec="red", mew=2,
                     label="tracked tip")
+        h, w = image.shape
+        ax.set_xlim(-0.5, w - 0.5)
+        ax.set_ylim(h - 0.5, -0.5)
         ax.set_axis_off()
         ax.set_title(f"loop {k}: X-ray frame", fontsize=9)
         ax.legend(loc="lower left", fontsize=6, frameon=False, labelcolor="white")
