@@ -16,7 +16,8 @@ from numpy.typing import NDArray
 from vp3d.sim.simulator import Simulator
 from vp3d.tree import VesselTree
 
-__all__ = ["OracleParams", "Oracle", "run_oracle", "OracleResult"]
+__all__ = ["OracleParams", "Oracle", "run_oracle", "OracleResult", "bring_into_view",
+           "tip_in_view"]
 
 
 @dataclass(frozen=True)
@@ -205,3 +206,27 @@ def run_oracle(sim: Simulator, target_mm: NDArray[np.float64],
     error = float(np.linalg.norm(sim.tip_mm - oracle.target_mm))
     return OracleResult(error <= params.reach_mm, params.max_commands, error, np.array(tips),
                         max_force, peak)
+
+
+def tip_in_view(world, margin_px: float) -> bool:
+    """The true tip projects at least ``margin_px`` inside the world camera's image."""
+    uv = world.camera.project(world.tip_mm[None])[0]
+    w, h = world.camera.size_px
+    return bool(margin_px <= uv[0] <= w - 1 - margin_px and margin_px <= uv[1] <= h - 1 - margin_px)
+
+
+def bring_into_view(world, tree: VesselTree, target_mm: NDArray[np.float64], *,
+                    margin_px: float, near_mm: float, max_commands: int) -> int | None:
+    """Drive ``world`` with the oracle until the true tip is on the route to ``target_mm`` and
+    ``margin_px`` inside the image (or within ``near_mm`` of the target, for a view that shows
+    only its surroundings). Returns the number of commands it took, None if ``max_commands``
+    were not enough. How the benchmark harness and the RL demonstrations start a trial."""
+    oracle = Oracle(tree, target_mm)
+    for k in range(max_commands):
+        node = int(tree.containing_node(world.tip_mm)[0])
+        if node in oracle._index and tip_in_view(world, margin_px):
+            return k
+        if np.linalg.norm(world.tip_mm - oracle.target_mm) <= near_mm:
+            return k
+        world.command(*oracle.act(world.tip_mm, world.tip_direction))
+    return None

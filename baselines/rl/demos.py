@@ -3,9 +3,7 @@
 * :class:`InViewWorld` wraps a world (a :class:`~vp3d.sim.Simulator` or
   :class:`~vp3d.sim.KinematicWorld`) so that ``reset`` also drives the wire from the femoral
   access into the task's field of view with the ground-truth oracle, as the benchmark harness
-  does before a method's first frame (``vp3d.cli.harness.advance_into_view``; the baselines may
-  not import the command line, so the same rule is restated here). Training episodes then start
-  where evaluation episodes start.
+  does before a method's first frame: both call :func:`vp3d.sim.oracle.bring_into_view`.
 * :func:`oracle_action` maps one oracle command ``(translate_mm, rotate_deg)`` to the env's
   discrete action (:data:`vp3d.envs.actions.DISCRETE_COMMANDS`).
 * :func:`record_demos` runs the oracle through ``vp3d/Navigate-v0`` (image observations,
@@ -23,11 +21,12 @@ from numpy.typing import NDArray
 from vp3d.envs.navigate import NavigateEnv
 from vp3d.phantoms import Phantom
 from vp3d.sim import KinematicWorld, Simulator
-from vp3d.sim.oracle import Oracle
+from vp3d.sim.oracle import Oracle, bring_into_view
 
 __all__ = ["InViewWorld", "Demos", "oracle_action", "record_demos", "make_world"]
 
-# The harness's defaults (vp3d.cli.harness.HarnessConfig): tip this far inside the image.
+# The shipped policy's demonstrations started 40 px inside the image (the harness now starts
+# trials 100 px inside: HarnessConfig.view_margin_px); kept so that training reproduces.
 VIEW_MARGIN_PX = 40.0
 MAX_SETUP_COMMANDS = 150
 R_TH_MM = 5.0
@@ -72,24 +71,12 @@ class InViewWorld:
     def sim_time_s(self) -> float:
         return self._world.sim_time_s
 
-    def _in_view(self) -> bool:
-        uv = self.camera.project(self._world.tip_mm[None])[0]
-        w, h = self.camera.size_px
-        m = VIEW_MARGIN_PX
-        return bool(m <= uv[0] <= w - 1 - m and m <= uv[1] <= h - 1 - m)
-
     def reset(self, seed: int | None = None) -> None:
         self._world.reset(seed)
-        tree = self.phantom.tree
-        oracle = Oracle(tree, self.target_mm)
-        for k in range(MAX_SETUP_COMMANDS):
-            node = int(tree.containing_node(self._world.tip_mm)[0])
-            if (node in oracle._index and self._in_view()) or \
-                    np.linalg.norm(self._world.tip_mm - self.target_mm) <= 3 * R_TH_MM:
-                self.setup_commands = k
-                return
-            self._world.command(*oracle.act(self._world.tip_mm, self._world.tip_direction))
-        self.setup_commands = MAX_SETUP_COMMANDS
+        k = bring_into_view(self._world, self.phantom.tree, self.target_mm,
+                            margin_px=VIEW_MARGIN_PX, near_mm=3 * R_TH_MM,
+                            max_commands=MAX_SETUP_COMMANDS)
+        self.setup_commands = MAX_SETUP_COMMANDS if k is None else k
 
     def command(self, translate_mm: float, rotate_deg: float):
         return self._world.command(translate_mm, rotate_deg)

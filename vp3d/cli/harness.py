@@ -61,27 +61,18 @@ def make_world(phantom: Phantom, task: int | None, seed: int, world: str):
     return cls(phantom, task=task, seed=seed)
 
 
-def _in_view(world, margin_px: float) -> bool:
-    uv = world.camera.project(world.tip_mm[None])[0]
-    w, h = world.camera.size_px
-    return bool(margin_px <= uv[0] <= w - 1 - margin_px and margin_px <= uv[1] <= h - 1 - margin_px)
-
-
 def advance_into_view(world, phantom: Phantom, target: str, config: HarnessConfig) -> int:
     """Drive the wire with the ground-truth oracle until the true tip is on the route and inside
     the view; returns the number of setup commands. Raises BackendError if it cannot."""
-    from vp3d.sim.oracle import Oracle
+    from vp3d.sim.oracle import bring_into_view
 
-    oracle = Oracle(phantom.tree, phantom.target_mm(target))
-    for k in range(config.max_setup_commands):
-        node = int(phantom.tree.containing_node(world.tip_mm)[0])
-        if node in oracle._index and _in_view(world, config.view_margin_px):
-            return k
-        if np.linalg.norm(world.tip_mm - oracle.target_mm) <= config.r_th_mm * 3:
-            return k   # a view that shows only the target's surroundings: start there
-        world.command(*oracle.act(world.tip_mm, world.tip_direction))
-    raise BackendError(f"setup: the wire did not reach the field of view in "
-                       f"{config.max_setup_commands} commands")
+    k = bring_into_view(world, phantom.tree, phantom.target_mm(target),
+                        margin_px=config.view_margin_px, near_mm=3 * config.r_th_mm,
+                        max_commands=config.max_setup_commands)
+    if k is None:
+        raise BackendError(f"setup: the wire did not reach the field of view in "
+                           f"{config.max_setup_commands} commands")
+    return k
 
 
 def operator_click(world) -> Callable[[np.ndarray, tuple[int, int]], int]:
