@@ -9,7 +9,6 @@ episode. The aggregator reads these files only.
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -18,7 +17,7 @@ from typing import Any
 
 from vp3d.errors import InputError
 
-__all__ = ["EpisodeRecord", "EpisodeLog", "read_episodes", "episode_key", "RECORD_FIELDS"]
+__all__ = ["EpisodeRecord", "EpisodeLog", "read_episodes", "episode_key"]
 
 
 @dataclass(frozen=True)
@@ -52,9 +51,6 @@ class EpisodeRecord:
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), separators=(",", ":"), allow_nan=False)
-
-
-RECORD_FIELDS = tuple(EpisodeRecord.__dataclass_fields__)
 
 
 def episode_key(row: dict[str, Any]) -> tuple:
@@ -121,14 +117,13 @@ class EpisodeLog:
 
     def append(self, record: EpisodeRecord) -> None:
         """Write one record as a line, flushed and synced before returning."""
-        line = record.to_json()
+        self.append_line(record.to_json())
+
+    def append_line(self, line: str) -> None:
+        """Write one record's JSON line (as :meth:`EpisodeRecord.to_json` gives it; episodes
+        from worker processes arrive that way), flushed and synced before returning."""
         with open(self.path, "a", encoding="utf-8") as f:
             f.write(line + "\n")
             f.flush()
             os.fsync(f.fileno())
         self.finished.add(episode_key(json.loads(line)))
-
-
-def finite_or_none(x: float) -> float | None:
-    """JSON has no NaN: non-finite numbers are recorded as null."""
-    return float(x) if math.isfinite(x) else None

@@ -13,26 +13,15 @@ from vp3d.perception.mapping_bench import mapping_accuracy
 from vp3d.phantoms import load_phantom, save_phantom
 from vp3d.phantoms.importer import import_phantom, voxelize_mesh
 from vp3d.phantoms.lumen import lumen_mesh
-from vp3d.tree import VesselTree
 
 PESCIO = Path("/work/shared/data/pescio-aorta")
 VOXEL_MM = 0.6
 
 
-def y_tree() -> VesselTree:
-    trunk = np.linspace([0, 0, -60], [0, 0, 0], 61)
-    left = np.linspace([0, 0, 0], [30, 5, 40], 51)[1:]
-    right = np.linspace([0, 0, 0], [-25, -5, 45], 52)[1:]
-    parents = np.concatenate([[-1], np.arange(60), [60], 61 + np.arange(49), [60],
-                              111 + np.arange(50)])
-    radii = np.concatenate([np.full(61, 5.0), np.linspace(4, 3, 50), np.linspace(4, 3, 51)])
-    return VesselTree.from_arrays(np.concatenate([trunk, left, right]), parents, radii)
-
-
 @pytest.fixture(scope="module")
-def y_mesh(tmp_path_factory):
+def y_mesh(tmp_path_factory, y_tree):
     """The Y tree's lumen surface, written in metres (as many STL exports are)."""
-    tree = y_tree()
+    tree = y_tree
     mesh = lumen_mesh(tree, spacing_mm=0.8)
     mesh.apply_scale(0.001)
     path = tmp_path_factory.mktemp("y") / "y.stl"

@@ -13,20 +13,8 @@ from vp3d.perception.mapping import MappingParams, map_cta, map_cta_file, map_ma
 from vp3d.perception.mapping_bench import bench_mapping, mapping_accuracy
 from vp3d.perception.skeleton3d import SkeletonParams
 from vp3d.phantoms.cta import CtaParams, synthetic_cta, write_cta
-from vp3d.tree import VesselTree
 
 COARSE_MM = 1.6  # the default phantom at 2x the default spacing keeps this file fast
-
-
-def y_tree() -> VesselTree:
-    """A trunk (r 5 mm) that splits into two tapering branches."""
-    trunk = np.linspace([0, 0, -60], [0, 0, 0], 61)
-    left = np.linspace([0, 0, 0], [30, 5, 40], 51)[1:]
-    right = np.linspace([0, 0, 0], [-25, -5, 45], 52)[1:]
-    parents = np.concatenate([[-1], np.arange(60), [60], 61 + np.arange(49), [60],
-                              111 + np.arange(50)])
-    radii = np.concatenate([np.full(61, 5.0), np.linspace(4, 3, 50), np.linspace(4, 3, 51)])
-    return VesselTree.from_arrays(np.concatenate([trunk, left, right]), parents, radii)
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +25,8 @@ def coarse(phantom):
 
 
 @pytest.fixture(scope="module")
-def y_cta():
-    tree = y_tree()
+def y_cta(y_tree):
+    tree = y_tree
     volume, affine = synthetic_cta(tree, CtaParams(spacing_mm=1.0, margin_mm=10.0))
     return tree, volume, affine
 

@@ -112,7 +112,7 @@ def run_bench(config: BenchConfig, out: Path, *, resume: bool = False) -> dict[s
                 for fut in finished:
                     pending.pop(fut)
                     line = fut.result()
-                    _append_line(log, line)
+                    log.append_line(line)
                     stats["run"] += 1
                     stats["failed"] += not json.loads(line)["success"]
                     progress.advance(bar)
@@ -128,16 +128,6 @@ def _target(config: BenchConfig, task: int) -> str:
     from vp3d.cli.phantom_cmd import resolve_phantom
 
     return resolve_phantom(config.phantom).task(task).target
-
-
-def _append_line(log, line: str) -> None:
-    from vp3d.records import episode_key
-
-    with open(log.path, "a", encoding="utf-8") as f:
-        f.write(line + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    log.finished.add(episode_key(json.loads(line)))
 
 
 def write_tables(out: Path, title: str = "Five-task benchmark") -> Path:
