@@ -2,8 +2,11 @@
 
 It is the simulator's acceptance test (can a wire with an angled tip reach each target at all?)
 and the expert whose demonstrations pre-train the RL baseline. It is never the pilot: it sees
-the true tip. Policy: in a wrong branch, pull back; approaching a bifurcation on the route, roll
-until the tip points into the route's next stretch; otherwise advance.
+the true tip. Policy: in a wrong branch, pull back (unless the tip is still beside the route
+branch's opening and aimed at it: push on); approaching a bifurcation on the route, roll (the
+shorter way) until the tip's end lies on the side of the vessel where the route's branch leaves;
+otherwise advance, in short steps near the target. It reads only what a scripted expert watching
+the wire would: the tip's position and direction, and the tree.
 """
 
 from __future__ import annotations
@@ -31,7 +34,18 @@ class OracleParams:
     to this far before its fork before pushing again; ``route_tol_mm``: a tip this far outside
     the route's lumen tubes still counts as on the route; ``reach_mm``: success radius;
     ``max_commands``: give up after this many; ``rotate``: False never rolls (the tip-shape
-    ablation)."""
+    ablation); ``aim_by_position``: aim with where the tip END lies in the cross-section (its
+    offset from the parent vessel's axis, within ``aim_position_deg`` of the branch's side),
+    as an operator watching the tip would, rather than with the way the tip points (a rolled J
+    swings its end around on a circle, so the two can differ by up to 90 degrees); the tip's
+    direction decides while its end is near the axis. Within 45 degrees the rolls shrink to
+    ``fine_roll_deg``; ``roll_shorter_way``: roll toward the branch's side the shorter way
+    round (else always the same way); ``approach_step_mm``: the forward step within
+    ``approach_mm`` of the target (along the route); ``push_past_ostium``: a tip just past
+    the route's fork, off the route but still beside the branch's opening and aimed at it,
+    keeps pushing (see :meth:`Oracle._ostium_extent`) before it is pulled back, and a tip
+    still beside the opening of the other branch at the fork just passed pushes on before it
+    rolls for the next fork."""
 
     advance_mm: float = 10.0
     fork_step_mm: float = 4.0
@@ -45,6 +59,13 @@ class OracleParams:
     reach_mm: float = 5.0
     max_commands: int = 300
     rotate: bool = True
+    aim_by_position: bool = True
+    aim_position_deg: float = 20.0
+    fine_roll_deg: float = 10.0
+    roll_shorter_way: bool = True
+    approach_mm: float = 15.0
+    approach_step_mm: float = 2.0
+    push_past_ostium: bool = True
 
 
 @dataclass(frozen=True)
@@ -82,6 +103,9 @@ class Oracle:
         seg = np.diff(pts, axis=0)
         self._seg = (pts[:-1], seg, np.maximum((seg * seg).sum(-1), 1e-12))
         self._back_to: float | None = None
+        self._extent = {float(f): self._ostium_extent(float(f)) for f in self._forks}
+        self._sibling_extent = {float(f): self._ostium_extent(float(f), sibling=True)
+                                for f in self._forks}
 
     def _ahead(self, node: int, child: int) -> NDArray[np.float64]:
         """Unit direction from ``node`` to the point ``look_ahead_mm`` down ``child``'s vessel
@@ -121,24 +145,46 @@ class Oracle:
             if fork is None:
                 self._rolled = 0.0
                 return -p.retract_mm, 0.0
+            if p.push_past_ostium and self._back_to is None:
+                # Just past the fork but still beside the branch's opening, aimed at it: push
+                # on, the tip drops in further along (a shallow branch opens late).
+                past = float(np.dot(tip_mm - self._point_at(fork), self._fork_axis(fork)))
+                aim = self._aim_error(fork, tip_mm, tip_dir)
+                if (0.0 < past < self._extent[fork] and aim is not None
+                        and aim[0] <= aim[1]):
+                    return p.fork_step_mm, 0.0
             self._back_to = fork - p.back_off_mm
-            return self._aim_then(fork, tip_dir, -p.fork_step_mm)
+            return self._aim_then(fork, tip_mm, tip_dir, -p.fork_step_mm)
         if self._back_to is not None:
             if s > self._back_to:
-                return self._aim_then(self._back_to + p.back_off_mm, tip_dir, -p.fork_step_mm)
+                return self._aim_then(self._back_to + p.back_off_mm, tip_mm, tip_dir,
+                                      -p.fork_step_mm)
             self._back_to = None
         # The fork just passed (the tip may still hang at its ostium) unless the next step
         # would cross the one after it: that one decides now.
         ahead = self._forks[self._forks > s - 3.0]
         if len(ahead) > 1 and ahead[1] - s <= p.fork_step_mm:
             ahead = ahead[1:]
+        behind = self._forks[self._forks <= s]
+        beside = (p.push_past_ostium and len(behind) > 0 and len(ahead) > 0
+                  and ahead[0] > behind[-1] and ahead[0] - s > p.fork_step_mm
+                  and s - behind[-1] < self._sibling_extent[float(behind[-1])])
+        if beside:
+            # Still beside the opening of the other branch at the fork just passed: rolling
+            # now would drop the tip into it. Push on first.
+            self._rolled = 0.0
+            return p.fork_step_mm, 0.0
         if len(ahead) == 0 or ahead[0] - s > p.bifurcation_mm:
             self._rolled = 0.0
             behind = self._forks[self._forks <= s]
             if len(behind) and s - behind[-1] < p.bifurcation_mm:
                 return p.fork_step_mm, 0.0  # just into a branch: push gently, it may prolapse
+            if self._arc[-1] - s < p.approach_mm:
+                # Close to the target: short steps, or an angled tip riding the wall passes
+                # it (its end is off the vessel's axis) between two pushes.
+                return p.approach_step_mm, 0.0
             return p.advance_mm, 0.0
-        return self._aim_then(ahead[0], tip_dir, p.fork_step_mm)
+        return self._aim_then(ahead[0], tip_mm, tip_dir, p.fork_step_mm)
 
     def _route_arc(self, tip_mm: NDArray[np.float64]) -> float | None:
         """Arc length along the route of a tip inside the route's lumen tubes (the deepest
@@ -162,25 +208,81 @@ class Oracle:
         k = int(np.argmin(dist))
         return float(self._forks[k]) if dist[k] < self.params.bifurcation_mm else None
 
-    def _aim_then(self, fork: float, tip_dir: NDArray[np.float64],
+    def _fork_axis(self, fork: float) -> NDArray[np.float64]:
+        axis = self._point_at(fork) - self._point_at(fork - 10.0)
+        return axis / max(np.linalg.norm(axis), 1e-9)
+
+    def _ostium_extent(self, fork: float, sibling: bool = False) -> float:
+        """How far past ``fork`` (along the parent's axis) the route's branch (or, with
+        ``sibling``, the widest-opening other branch) still opens out of the parent: where its
+        centerline leaves the parent's radius, plus its own radius. A shallow branch (a
+        subclavian off the arch) opens well past its fork."""
+        tree, i = self.tree, int(np.searchsorted(self._arc, fork))
+        fork_node = int(self.route[i])
+        pf, axis = tree.points_mm[fork_node], self._fork_axis(fork)
+        R = float(tree.radii_mm[fork_node])
+        if sibling:
+            starts = [int(c) for c in tree.children(fork_node) if c != self.route[i + 1]]
+        else:
+            starts = [int(self.route[i + 1])]
+        extent = 0.0
+        for node in starts:
+            for _ in range(len(tree)):
+                d = tree.points_mm[node] - pf
+                axial = float(np.dot(d, axis))
+                if np.linalg.norm(d - axial * axis) > R:
+                    extent = max(extent, max(axial, 0.0) + float(tree.radii_mm[node]))
+                    break
+                nxt = tree.children(node)
+                if len(nxt) == 0:
+                    break
+                node = int(nxt[0])
+        return extent
+
+    def _aim_error(self, fork: float, tip_mm: NDArray[np.float64],
+                   tip_dir: NDArray[np.float64]) -> tuple[float, float, float] | None:
+        """(error, tolerance, turn) of the tip's aim at the route's side at ``fork`` (degrees;
+        turn > 0: the route's side lies counter-clockwise about the vessel's axis), or None if
+        the branches leave the same way."""
+        p = self.params
+        axis = self._fork_axis(fork)
+        want = self._sides[fork]
+        want_side = want - np.dot(want, axis) * axis
+        if np.linalg.norm(want_side) < 0.1:
+            return None
+        tip_side = tip_dir - np.dot(tip_dir, axis) * axis
+        tolerance = p.aim_deg
+        if p.aim_by_position:
+            off = tip_mm - self._point_at(fork)
+            off = off - np.dot(off, axis) * axis
+            node = self.route[int(np.clip(np.searchsorted(self._arc, fork), 0,
+                                          len(self.route) - 1))]
+            if np.linalg.norm(off) > 0.4 * float(self.tree.radii_mm[node]):
+                tip_side, tolerance = off, p.aim_position_deg
+        cos = float(np.dot(want_side, tip_side)
+                    / max(np.linalg.norm(want_side) * np.linalg.norm(tip_side), 1e-9))
+        turn = float(np.dot(np.cross(tip_side, want_side), axis))
+        return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))), tolerance, turn
+
+    def _aim_then(self, fork: float, tip_mm: NDArray[np.float64], tip_dir: NDArray[np.float64],
                   translate_mm: float) -> tuple[float, float]:
         """Turn the tip toward the side of the vessel where the route's branch leaves (the
         clock-face angle in the cross-section), then move ``translate_mm``."""
         p = self.params
-        axis = self._point_at(fork) - self._point_at(fork - 10.0)
-        axis /= max(np.linalg.norm(axis), 1e-9)
-        want = self._sides[fork]
-        want_side = want - np.dot(want, axis) * axis
-        tip_side = tip_dir - np.dot(tip_dir, axis) * axis
-        if np.linalg.norm(want_side) < 0.1 or not p.rotate:
+        aim = self._aim_error(fork, tip_mm, tip_dir)
+        if aim is None or not p.rotate:
             self._rolled = 0.0  # the branches leave the same way: no side to aim at
             return translate_mm, 0.0
-        cos = float(np.dot(want_side, tip_side)
-                    / max(np.linalg.norm(want_side) * np.linalg.norm(tip_side), 1e-9))
-        aimed = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) <= p.aim_deg
+        error, tolerance, turn = aim
+        aimed = error <= tolerance
         if not aimed and self._skip_aim == 0 and self._rolled < 360.0:
-            self._rolled += p.roll_deg
-            return 0.0, p.roll_deg
+            roll = p.fine_roll_deg if error < 45.0 else p.roll_deg
+            self._rolled += roll
+            if p.roll_shorter_way and turn < 0:
+                # A roll of the base turns the tip the same way about the vessel's axis (the
+                # wire runs along it): take the shorter way round.
+                roll = -roll
+            return 0.0, roll
         if not aimed and self._skip_aim == 0:
             self._skip_aim = 3  # a full turn did not aim: move a few steps before trying again
         else:

@@ -29,21 +29,30 @@ def _check(obj: object, positive: tuple[str, ...] = (), non_negative: tuple[str,
 class WireParams:
     """A 0.035" guidewire with an angled tip.
 
-    The distal ``n_links * link_mm`` (48 mm by default) is simulated with contact dynamics; the
-    proximal shaft lies on the path the distal part has travelled. Bending is rigid-plastic: each
-    joint holds its rest angle until the bending moment exceeds its cap, then yields at that
-    moment, and springs back when unloaded. The tip is softer than the shaft (stEVE's tip/shaft
-    stiffness ratio is about 0.2).
+    The distal ``n_links * link_mm`` (30 mm by default: the angled tip and two shaft links) is
+    simulated with contact dynamics; the proximal shaft lies on the path the tip has travelled,
+    like a catheter advanced over the wire behind its tip (see ``vp3d.sim.track``): only the
+    dynamic 30 mm can buckle or prolapse, so a push reaches the tip along that path. Branch
+    selection is then decided by where the tip goes, and a tip hooked into an ostium is easier
+    to advance than a free wire in a wide aorta would be (a catheter-assisted wire). Bending is
+    rigid-plastic: each joint holds its rest angle until the bending moment exceeds its cap,
+    then yields at that moment, and springs back when unloaded. The tip is softer than the
+    shaft (half its moment cap; stEVE's tip/shaft stiffness ratio is about 0.2).
     """
 
     diameter_mm: float = 0.89
     length_mm: float = 1500.0
     link_mm: float = 3.0
-    n_links: int = 16
-    tip_angle_deg: float = 72.0      # stEVE's J tip: 0.4 pi over a 12 mm bend radius
-    tip_length_mm: float = 15.0
-    shaft_moment_cap: float = 0.1    # bending moment cap per joint, simulator units (see physics)
-    tip_moment_ratio: float = 0.15   # tip cap / shaft cap
+    n_links: int = 10
+    # A 90 degree angled tip spread over 24 mm (bend radius ~15 mm, free lateral reach ~15 mm):
+    # long and stiff enough to preload its end against the wall of the 20-27 mm aorta and arch,
+    # so it drops into an ostium it passes. The former 15 mm, 72 degree J with a 0.15 cap ratio
+    # reached only ~8.8 mm off the aorta's axis (wall at 9.55 mm), slid over the renal ostia and
+    # folded back when it caught (vp3d issue 3).
+    tip_angle_deg: float = 90.0
+    tip_length_mm: float = 24.0
+    shaft_moment_cap: float = 0.4    # bending moment cap per joint, simulator units (see physics)
+    tip_moment_ratio: float = 0.5    # tip cap / shaft cap
     link_mass_kg: float = 1e-3       # heavier than nitinol (12 mg) for a stable contact solver
     wire_friction: float = 0.1
     max_joint_speed_rad_s: float = 0.0   # 0: unlimited; a cap stops a jammed tip from whipping
@@ -88,14 +97,22 @@ class PhysicsParams:
     # from it if negative) by up to |shaft_offset_mm|, keeping shaft_margin_mm from the wall.
     shaft_offset_mm: float = 0.0
     shaft_margin_mm: float = 2.0
-    steer_link: int = 4              # the base heads for the vessel holding this joint
+    # The base heads for the vessel holding joint steer_link, or, if steer_link >= n_links,
+    # the tip end: then it turns into a side branch once the tip end is commit_mm outside the
+    # tubes of its current path (see Simulator._steer).
+    steer_link: int = 1000
+    commit_mm: float = 1.0
+    # Into a side branch the shaft runs diagonally across the parent to the ostium (see
+    # track.OstiumChords), keeping chord_margin_mm inside the lumen.
+    ostium_chords: bool = True
+    chord_margin_mm: float = 0.6
 
     def __post_init__(self) -> None:
         _check(self, positive=("dt_s", "solver_iterations", "translate_speed_mm_s",
                                "rotate_speed_deg_s", "max_translate_mm", "max_rotate_deg",
                                "base_max_force", "escape_mm"),
                non_negative=("wall_friction", "shaft_margin_mm",
-                             "steer_link"))
+                             "steer_link", "commit_mm", "chord_margin_mm"))
 
 
     def check_command(self, translate_mm: float, rotate_deg: float) -> None:

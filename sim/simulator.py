@@ -26,7 +26,7 @@ from vp3d.phantoms import Phantom
 from vp3d.sim.fluoro import FluoroParams, FluoroRenderer, Rendered
 from vp3d.sim.params import MotionParams, PhysicsParams, WireParams
 from vp3d.sim.physics import WirePhysics
-from vp3d.sim.track import BaseTrack, quat_from_z
+from vp3d.sim.track import BaseTrack, OstiumChords, quat_from_z
 
 __all__ = ["Simulator", "SimulationError", "CommandResult", "lumen_obj_path"]
 
@@ -38,8 +38,11 @@ START_DEPTH_MM = 6.0
 MAX_LEAD_MM = 3.0
 # Pushing stalls while the last joint is this close to a vessel's closed end (beyond its radius).
 END_STALL_MM = 3.0
-# Every STEER_EVERY steps the base re-aims at the vessel holding joint PhysicsParams.steer_link.
+# Every STEER_EVERY steps the base re-aims at the vessel holding the tip end (or joint
+# PhysicsParams.steer_link, if that is below n_links).
 STEER_EVERY = 8
+# A tip this much deeper inside another vessel than inside any on the base's path commits too.
+COMMIT_DEPTH_MM = 3.0
 
 
 class SimulationError(BackendError):
@@ -123,6 +126,8 @@ class Simulator:
                                     quat_from_z(direction))
         self._initial_state = self._physics.save()
         self._max_insertion_mm = wire.length_mm - wire.dynamic_length_mm
+        self._chords = (OstiumChords(phantom.tree, physics.chord_margin_mm)
+                        if physics.ostium_chords else None)
         leaves = phantom.tree.leaves
         self._ends_mm = phantom.tree.points_mm[leaves]
         self._end_radii_mm = phantom.tree.radii_mm[leaves]
@@ -158,7 +163,8 @@ class Simulator:
         ahead = int(tree.containing_node(self._start_position + 12.0 * self._start_direction)[0])
         p = self.physics_params
         self._track = BaseTrack(tree.points_mm, tree.path(tree.root, ahead), START_DEPTH_MM,
-                                tree.radii_mm, p.shaft_offset_mm, p.shaft_margin_mm)
+                                tree.radii_mm, p.shaft_offset_mm, p.shaft_margin_mm,
+                                self._chords)
         self._motion_phase = rng_motion.uniform(0.0, 2 * math.pi, size=2)
         self.sim_time_s = 0.0
         self.last = CommandResult(0, 0.0, 0.0, 0.0)
@@ -182,15 +188,12 @@ class Simulator:
         ds, dphi = translate_mm / n, rotate_rad / n
         forces = np.zeros(n)
         push = 0.0
-        tree = self.phantom.tree
         at_end = False
         for i in range(n):
             if ds > 0 and i % STEER_EVERY == 0:
                 at_end = self._tip_at_vessel_end()
             if ds != 0 and i % STEER_EVERY == 0:
-                # Head for the vessel the wire occupies a few links ahead of its base.
-                ahead = phys.joint_position_mm(min(p.steer_link, self.wire_params.n_links - 1))
-                track.steer(tree.path(tree.root, int(tree.containing_node(ahead)[0])))
+                self._steer()
             if ds > 0:
                 step = min(ds, self._max_insertion_mm - track.insertion_mm)
                 # A jammed wire does not advance: the grip never runs more than MAX_LEAD_MM
@@ -210,6 +213,30 @@ class Simulator:
         return CommandResult(steps=n, max_force_n=_sustained_max(forces), duration_s=n * p.dt_s,
                              insertion_mm=track.insertion_mm, peak_force_n=float(forces.max()),
                              push_force_n=push)
+
+    def _steer(self) -> None:
+        """Aim the base's track at the vessel the wire's tip end is in (follow the leader).
+
+        The track leaves its current path for one that branches off it only once the tip end
+        is committed to the new vessel: ``commit_mm`` outside the tubes of every vessel on the
+        current path (hooked into an ostium, not grazing it), or at least
+        ``COMMIT_DEPTH_MM`` deeper inside the new vessel than inside any of the current path's
+        (back out of a side branch, well into the main vessel). As an operator advancing a
+        catheter over the wire would, the shaft then follows the tip."""
+        p, tree, track, phys = self.physics_params, self.phantom.tree, self._track, self._physics
+        if p.steer_link < self.wire_params.n_links:
+            ahead = phys.joint_position_mm(p.steer_link)
+            track.steer(tree.path(tree.root, int(tree.containing_node(ahead)[0])))
+            return
+        tip = phys.chain_mm()[-1]
+        path = tree.path(tree.root, int(tree.containing_node(tip)[0]))
+        common = track.common_nodes(path)
+        if common < min(len(path), len(track.path)):  # it branches off the current path
+            here = track.clearance_mm(tip)
+            there = track.clearance_mm(tip, path, max(common - 1, 0))
+            if here < p.commit_mm and there > here - COMMIT_DEPTH_MM:
+                return
+        track.steer(path)
 
     def _tip_at_vessel_end(self) -> bool:
         """Is the tip at the closed end of a truncated vessel? The phantom's vessels stop where

@@ -1,9 +1,12 @@
-"""Where the wire's base goes: along the vessel centerline, toward where the wire ahead is.
+"""Where the wire's base goes: along the vessel centerline, toward where the wire's tip is.
 
 Only the distal wire is dynamic; its base is the point where the robot's push and twist enter.
-The proximal shaft is taut along the centerline of the tree path the wire has taken, and the
-drawn wire is that shaft plus the dynamic chain, so picture and physics agree.
-Pure numpy; quaternions are (x, y, z, w) as PyBullet's.
+The proximal shaft is taut along the centerline of the tree path the wire's tip has taken
+(follow the leader: the simulator switches the path into a side branch once the tip end is
+committed to it), cutting across a wide parent vessel to a side branch's ostium on a straight
+chord (:class:`OstiumChords`), as a wire pulled taut, or a catheter advanced over it, would.
+The drawn wire is that shaft plus the dynamic chain, so picture and physics agree.
+Pure numpy (the chords read a ``VesselTree``); quaternions are (x, y, z, w) as PyBullet's.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["BaseTrack", "quat_multiply", "quat_about_z", "quat_from_z"]
+__all__ = ["BaseTrack", "OstiumChords", "quat_multiply", "quat_about_z", "quat_from_z"]
 
 Vec = NDArray[np.float64]
 
@@ -67,18 +70,105 @@ def _min_rotation(a: Vec, b: Vec) -> Vec:
     return q / np.linalg.norm(q)
 
 
+def tube_clearance_mm(nodes: Vec, radii: Vec, point_mm: Vec) -> float:
+    """Distance (mm) of ``point_mm`` outside the tubes of a polyline with radii at its nodes
+    (negative: inside the deepest one)."""
+    if len(nodes) == 1:
+        return float(np.linalg.norm(point_mm - nodes[0]) - radii[0])
+    pa, seg = nodes[:-1], np.diff(nodes, axis=0)
+    len2 = np.maximum((seg * seg).sum(-1), 1e-12)
+    t = np.clip(((point_mm - pa) * seg).sum(-1) / len2, 0.0, 1.0)
+    dist = np.linalg.norm(point_mm - (pa + t[:, None] * seg), axis=-1)
+    return float((dist - (radii[:-1] * (1 - t) + radii[1:] * t)).min())
+
+
+class OstiumChords:
+    """Where a path turns from a wide vessel into a side branch, the shaft cuts the corner.
+
+    A wire pushed into a side branch does not run down the parent's centerline to the fork and
+    then turn a right angle in mid-lumen: pulled taut by the push, it runs diagonally across the
+    parent to the ostium, as a catheter advanced over it would. At each fork of a path where the
+    path leaves the parent by more than ``min_turn_deg`` into a branch narrower than the parent,
+    the centerline nodes from one parent radius before the fork to the first branch node outside
+    the parent's radius are replaced by a straight chord, provided every point of the chord
+    keeps ``margin_mm`` inside the lumen (``tree.lumen_clearance_mm``); else the centerline is
+    kept. ``tree`` is a :class:`vp3d.tree.VesselTree`; results are cached per fork.
+    """
+
+    def __init__(self, tree, margin_mm: float = 0.6, min_turn_deg: float = 45.0):
+        self._tree, self._margin = tree, float(margin_mm)
+        self._cos = float(np.cos(np.radians(min_turn_deg)))
+        self._forks = set(int(n) for n in tree.bifurcations)
+        self._cache: dict[tuple[int, int], tuple[int, int] | None] = {}
+
+    def cut(self, path: NDArray[np.int64]) -> tuple[Vec, Vec]:
+        """(points (K, 3), node_s (len(path),)): the path's polyline with chords, and each path
+        node's arc position on it (a cut node gets the arc of the chord's end)."""
+        pts = self._tree.points_mm[path]
+        keep = np.ones(len(path), bool)
+        for i in range(1, len(path) - 1):
+            node = int(path[i])
+            if node not in self._forks:
+                continue
+            if self._tree.radii_mm[path[i + 1]] > 0.8 * self._tree.radii_mm[node]:
+                continue  # the path goes on in the main vessel here
+            key = (node, int(path[i + 1]))
+            if key not in self._cache:
+                self._cache[key] = self._chord(path, i)
+            span = self._cache[key]
+            if span is None:
+                continue
+            back, ahead = span  # nodes strictly between path[i - back] and path[i + ahead] go
+            if i - back < 0 or i + ahead >= len(path):
+                continue
+            keep[i - back + 1: i + ahead] = False
+        kept = np.flatnonzero(keep)
+        out = pts[kept]
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(out, axis=0), axis=1))])
+        node_s = arc[np.minimum(np.searchsorted(kept, np.arange(len(path))), len(kept) - 1)]
+        return out, node_s
+
+    def _chord(self, path: NDArray[np.int64], i: int) -> tuple[int, int] | None:
+        tree = self._tree
+        pts, r = tree.points_mm[path], tree.radii_mm[path]
+        R = float(r[i])
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        back, s = 0, 0.0
+        while i - back - 1 >= 0 and s < R:
+            s += seg[i - back - 1]
+            back += 1
+        ahead = 1
+        while i + ahead < len(path) - 1 and np.linalg.norm(pts[i + ahead] - pts[i]) <= R:
+            ahead += 1
+        if back == 0 or np.linalg.norm(pts[i + ahead] - pts[i]) <= R:
+            return None
+        d_in = pts[i] - pts[i - back]
+        d_out = pts[i + ahead] - pts[i]
+        cos = float(d_in @ d_out) / max(np.linalg.norm(d_in) * np.linalg.norm(d_out), 1e-9)
+        if cos > self._cos or r[i + ahead] >= R:
+            return None
+        a, b = pts[i - back], pts[i + ahead]
+        samples = a + np.linspace(0.0, 1.0, 24)[:, None] * (b - a)
+        if float(tree.lumen_clearance_mm(samples).max()) > -self._margin:
+            return None
+        return back, ahead
+
+
 class BaseTrack:
     """The base's target pose on the centerline, the tree path it runs on, and the insertion.
 
     The proximal shaft is modelled taut along the vessel centerline: the base slides along the
-    tree path from the entry toward the vessel that the wire ahead of it occupies, so loops the
-    distal wire forms are never frozen into the shaft, and the base never leaves the lumen.
+    tree path from the entry toward the vessel that the wire's tip occupies (``steer``), so
+    loops the distal wire forms are never frozen into the shaft, and the base never leaves the
+    lumen; with ``chords``, the path cuts across to side-branch ostia (:class:`OstiumChords`).
     Orientation is parallel-transported along the path (no spurious twist), then rolled.
     """
 
     def __init__(self, points_mm: Vec, path: NDArray[np.int64], start_mm: float,
-                 radii_mm: Vec | None = None, offset_mm: float = 0.0, margin_mm: float = 0.0):
+                 radii_mm: Vec | None = None, offset_mm: float = 0.0, margin_mm: float = 0.0,
+                 chords: OstiumChords | None = None):
         self._points = points_mm
+        self._chords = chords
         self._radii = np.zeros(len(points_mm)) if radii_mm is None else np.asarray(radii_mm)
         self._offset_mm, self._margin_mm = float(offset_mm), float(margin_mm)
         self._set_path(np.asarray(path, np.int64))
@@ -104,12 +194,22 @@ class BaseTrack:
                                   2 * (y * z + x * w)])
                 self.position_mm = self.centerline_mm + shift * side
 
-    def _set_path(self, path: NDArray[np.int64]) -> None:
+    def _geometry(self, path: NDArray[np.int64], chords: bool) -> tuple[Vec, Vec, Vec, Vec]:
+        """(points, arc, node arc, radii along the polyline) of ``path``."""
+        if self._chords is None or not chords:
+            pts = self._points[path]
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            return pts, arc, arc, self._radii[path]
+        pts, node_arc = self._chords.cut(path)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        return pts, arc, node_arc, np.interp(arc, node_arc, self._radii[path])
+
+    def _set_path(self, path: NDArray[np.int64],
+                  geometry: tuple[Vec, Vec, Vec, Vec] | None = None) -> None:
         self.path = path
-        pts = self._points[path]
+        pts, self._arc, self._node_arc, self._path_radii = (
+            self._geometry(path, True) if geometry is None else geometry)
         self._path_points = pts
-        self._path_radii = self._radii[path]
-        self._arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
 
     def _at(self, s: float) -> Vec:
         arc, pts = self._arc, self._path_points
@@ -142,14 +242,25 @@ class BaseTrack:
         self._place()
 
     def steer(self, path: NDArray[np.int64]) -> None:
-        """Follow ``path`` (from the root) if it runs through the base's position."""
+        """Follow ``path`` (from the root) if it runs through the base's position: its polyline
+        coincides with the current one from the entry up to the base (so the base does not
+        jump). With ostium chords, a path whose chord would start behind the base is taken with
+        the centerline corner instead."""
         path = np.asarray(path, np.int64)
-        n = min(len(path), len(self.path))
-        same = np.flatnonzero(path[:n] != self.path[:n])
-        common = n if len(same) == 0 else int(same[0])
-        if common >= 1 and self._arc[common - 1] >= self.arc_mm - 1e-9 or (
-                common == len(self.path) and len(path) > len(self.path)):
-            self._set_path(path)
+        if len(path) == len(self.path) and np.array_equal(path, self.path):
+            return
+        old = self._path_points
+        for chords in (True, False):
+            geometry = self._geometry(path, chords)
+            pts, arc = geometry[0], geometry[1]
+            n = min(len(pts), len(old))
+            differ = np.flatnonzero((pts[:n] != old[:n]).any(axis=1))
+            k = n if len(differ) == 0 else int(differ[0])
+            if k >= 1 and arc[k - 1] >= self.arc_mm - 1e-9 or (k == len(old) and len(pts) > k):
+                self._set_path(path, geometry)
+                return
+            if self._chords is None:
+                return
 
     def move(self, ds_mm: float) -> None:
         """Slide ``ds_mm`` along the path (negative: back), within [start, path end]."""
@@ -160,7 +271,21 @@ class BaseTrack:
         self._tangent = tangent
         self._place()
 
+    def clearance_mm(self, point_mm: Vec, path: NDArray[np.int64] | None = None,
+                     from_node: int = 0) -> float:
+        """How far ``point_mm`` lies outside the tubes around this track's path (or ``path``
+        from its node ``from_node`` on) (mm; negative: inside): is a point in those vessels?
+        (The vessels' centerline tubes, not the chords.)"""
+        path = self.path if path is None else np.asarray(path)[from_node:]
+        return tube_clearance_mm(self._points[path], self._radii[path], point_mm)
+
+    def common_nodes(self, path: NDArray[np.int64]) -> int:
+        """How many leading nodes ``path`` shares with this track's path."""
+        n = min(len(path), len(self.path))
+        differ = np.flatnonzero(np.asarray(path[:n]) != self.path[:n])
+        return n if len(differ) == 0 else int(differ[0])
+
     def trail_mm(self) -> Vec:
         """(K, 3) the proximal shaft: the centerline from the entry to the base."""
         i = int(np.searchsorted(self._arc, self.arc_mm))
-        return np.vstack([self._points[self.path[:i]], self.position_mm])
+        return np.vstack([self._path_points[:i], self.position_mm])

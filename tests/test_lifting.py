@@ -55,13 +55,33 @@ def test_constrained_lifting_keeps_the_reachable_branch_at_a_false_intersection(
     assert lifted.distance_px == pytest.approx(1.5, abs=0.5)
 
 
-def test_unconstrained_lift_equals_naive_and_point_lies_on_the_centerline(crossing):
+def test_first_frame_lift_equals_naive_away_from_crossings(crossing):
     tree, cam, a_nodes, _ = crossing
     tip = cam.project(tree.points_mm[a_nodes[5]]) + np.array([0.2, 0.3])
     a = lift_tip(tip, tree, cam, None)
     b = lift_tip_naive(tip, tree, cam, None)
     assert a.node == b.node and np.allclose(a.point_mm, b.point_mm)
     assert np.linalg.norm(a.point_mm - tree.points_mm[a_nodes[5]]) < 1.0
+
+
+def test_first_frame_lift_takes_the_shorter_way_in_at_a_false_intersection(crossing):
+    """Without an earlier frame, the tip on the crossing of A and B (whose projections cross)
+    goes to the vessel nearer the entry along the tree, not to the nearer centerline."""
+    tree, cam, a_nodes, b_nodes = crossing
+    uv_b = cam.project(tree.points_mm[b_nodes])
+    a20 = int(a_nodes[19])
+    uv_a20 = cam.project(tree.points_mm[a20])
+    near = uv_b[np.argmin(np.abs(uv_b[:, 1] - uv_a20[1]) + 50 * (uv_b[:, 1] < 0))]
+    tip = np.array([near[0], uv_a20[1] + 1.5])      # on B's centerline, inside A's tube
+    naive = lift_tip_naive(tip, tree, cam, None)
+    first = lift_tip(tip, tree, cam, None)
+    assert naive.branch_id != first.branch_id
+
+    def from_entry_mm(node):
+        pts = tree.points_mm[tree.path(tree.root, node)]
+        return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+    assert from_entry_mm(first.node) < from_entry_mm(naive.node) - 10.0
 
 
 def test_lifting_follows_the_registration(crossing):
@@ -122,4 +142,4 @@ def test_bad_inputs_raise(crossing):
     with pytest.raises(InputError):
         lift_tip([1.0, 1.0], tree, cam, None, previous_node=len(tree) + 3)
     with pytest.raises(InputError):
-        LiftingParams(tie_px=-1.0)
+        LiftingParams(tie=-1.0)

@@ -11,6 +11,7 @@ from vp3d.interfaces import Frame
 from vp3d.methods import Briefing
 from vp3d.pilot import Pilot, PilotParams
 from vp3d.strategy import BackwardForward
+from vp3d.tip_search import predict_tip_px
 
 
 class TruthMask:
@@ -72,3 +73,23 @@ def test_registration_divergence_holds_once(phantom):
     assert not pilot.loop_log[0]["registration_ok"] and a.translate_mm == 0.0
     assert "registration" in pilot.loop_log[0]["rule"]
     assert pilot.loop_log[1]["rule"] != pilot.loop_log[0]["rule"] or b.translate_mm != 0.0
+
+
+def test_forward_prediction_covers_every_branch_at_a_fork(phantom):
+    """Past a fork the tip may take any child: one predicted pixel per branch, the planned
+    route's first; backward there is one way."""
+    world = make_world(phantom, 1, 0, "kinematic")
+    tree, cam = phantom.tree, world.camera
+    target = int(tree.nearest_node(phantom.target_mm("left_renal")))
+    fork = int(tree.bifurcations[np.argmin(np.linalg.norm(
+        tree.points_mm[tree.bifurcations] - tree.points_mm[target], axis=1))])
+    before = int(tree.parents[tree.parents[fork]])
+    ahead = predict_tip_px(tree, tree.points_mm, before, target, 10.0, cam)
+    assert len(ahead) >= 2
+    route = tree.path(before, target)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(
+        tree.points_mm[route], axis=0), axis=1))])
+    first = np.array([np.interp(10.0, arc, tree.points_mm[route][:, k]) for k in range(3)])
+    assert np.linalg.norm(ahead[0] - cam.project(first[None])[0]) < 1.0
+    assert len(predict_tip_px(tree, tree.points_mm, before, target, -10.0, cam)) == 1
+    assert predict_tip_px(tree, tree.points_mm, before, target, 0.0, cam) == []

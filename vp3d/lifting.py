@@ -6,15 +6,18 @@ vessels cross in the image but not in 3D (a false intersection) the nearest proj
 lie on the wrong vessel. :func:`lift_tip` therefore only considers the edges the wire could
 have reached since the last frame: those whose nodes lie within ``max_travel_mm`` of path
 length along the tree from ``previous_node`` (the wire moves along the lumen, not across the
-image). Among those it takes the edge whose projected tube holds the tip deepest (distance to
-the projected centerline minus the projected radius: the 2D analogue of
-:meth:`VesselTree.containing_node`; a wire in a wide vessel is often nearer the centerline of
-a narrow neighbour than its own). Edges scoring within ``tie_px`` of the best tie: a tie
-between the previous node's branch and one that is not its child or parent (a crossing) goes
-to the previous branch, else to the branch nearest ``previous_node`` along the tree; a child or
-parent (the tip passing a junction) keeps the best score. The reported node is then the one
-whose tube holds the 3D estimate deepest, when reachable (so junctions are labelled as the tree
-labels them), else the edge's end nearest the lifted point.
+image); after a retraction only the way the wire came (the previous node's ancestors). Among
+those it takes the edge whose projected tube holds the tip deepest, as a fraction of the
+projected radius (distance to the projected centerline over the projected radius, minus 1: the
+2D analogue of :meth:`VesselTree.containing_node`, scaled so that a narrow branch inside a wide
+vessel's shadow can win). Edges scoring within ``tie`` of the best tie: a tie between the
+previous node's branch and one that is not its child or parent (a crossing) goes to the
+previous branch, else to the branch nearest ``previous_node`` along the tree; a child or
+parent (the tip passing a junction) keeps the best score. On a first frame (no previous node)
+a tube nearer the entry by more than ``FIRST_FRAME_MARGIN_MM`` of tree length wins over the
+deepest (the shorter way in). The reported node is then the one whose tube holds the 3D
+estimate deepest, when reachable (so junctions are labelled as the tree labels them), else the
+edge's end nearest the lifted point.
 :func:`lift_tip_naive` is the unconstrained nearest point, for comparison. Both are pure and
 vectorised (one pass over the edges plus a bounded Dijkstra on the tree).
 
@@ -50,15 +53,17 @@ class _Registration(Protocol):
 @dataclass(frozen=True)
 class LiftingParams:
     """``max_travel_mm``: how far along the tree the tip may have moved since the frame that
-    gave ``previous_node`` (one robot command moves the tip at most ~12 mm). ``tie_px``:
-    projected points this much farther than the nearest one still compete (then the previous
-    branch wins)."""
+    gave ``previous_node`` (one robot command moves the tip at most ~12 mm). ``tie``: edges
+    whose score (the tip's distance from the projected centerline as a fraction of the
+    projected radius, minus 1) is within this of the best still compete (then the previous
+    branch wins unless the best is a child or the parent of it); 2 radii, measured with the
+    score on the physics world (see ``_lift``)."""
 
     max_travel_mm: float = 20.0
-    tie_px: float = 2.0
+    tie: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("max_travel_mm", "tie_px"):
+        for name in ("max_travel_mm", "tie"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise InputError(f"must be a finite number >= 0, got {value}", field=name)
@@ -84,6 +89,11 @@ class Lifted:
     tip_mm: NDArray[np.float64]
     tip_registered_mm: NDArray[np.float64]
 
+
+# On a first frame, a tube holding the tip this much nearer the entry (along the tree) than the
+# deepest one is taken instead: more than a junction's few mm, less than a false crossing's
+# detour (the vessel that crosses must leave the wire's and come back).
+FIRST_FRAME_MARGIN_MM = 10.0
 
 _GRAPHS: weakref.WeakKeyDictionary[VesselTree, sparse.csr_matrix] = weakref.WeakKeyDictionary()
 _DEFAULT = LiftingParams()
@@ -126,7 +136,7 @@ def _registered(tree: VesselTree, registration: _Registration | None) -> NDArray
 
 def _lift(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
           registration: _Registration | None, path_mm: NDArray[np.float64] | None,
-          previous_node: int | None, tie_px: float) -> Lifted:
+          previous_node: int | None, tie: float, first: bool = False) -> Lifted:
     tip = np.asarray(tip_px, np.float64).reshape(-1)
     if tip.shape != (2,) or not np.isfinite(tip).all():
         raise InputError(f"must be a finite (u, v) pixel, got {tip_px!r}", field="tip_px")
@@ -155,15 +165,27 @@ def _lift(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
         if path_mm is None:
             k = int(np.argmin(d))
         else:
-            # How deep the tip lies inside each projected tube (the 2D analogue of
-            # VesselTree.containing_node): a wire in a wide vessel is often nearer the
-            # centerline of a narrow neighbour than its own.
+            # How deep the tip lies inside each projected tube, as a fraction of the tube's
+            # projected radius (< 0 inside): a wire against a wide vessel's wall can be
+            # nearer the centerline of a narrow neighbour than its own, and a narrow branch
+            # inside a wide vessel's shadow must still be able to win (an absolute depth in
+            # px always favours the wide vessel). Measured on the physics world, 3 seeds x 5
+            # tasks: the pilot reached 8 of 15 with this score, 6 with the absolute one.
             depth = camera.depth_mm(reg[ea] + t[:, None] * (reg[eb] - reg[ea]))
             r_mm = tree.radii_mm[ea] * (1 - t) + tree.radii_mm[eb] * t
-            score = d - camera.K[0, 0] * r_mm / np.maximum(depth, 1e-6)
+            r_px = np.maximum(camera.K[0, 0] * r_mm / np.maximum(depth, 1e-6), 1e-6)
+            score = d / r_px - 1.0
             k = int(np.argmin(score))
-            if previous_node is not None and tie_px > 0:
-                k = _break_tie(tree, ea, eb, score, k, path_mm, previous_node, tie_px)
+            if first:
+                # No earlier frame: a tube that holds the tip and lies much nearer the entry
+                # along the tree wins over the deepest one (the wire took the shorter way in;
+                # a vessel crossing it in the image lies farther along the tree).
+                along = path_mm[ea] + t * (path_mm[eb] - path_mm[ea])
+                inside = np.flatnonzero((score < 0) & (along < along[k] - FIRST_FRAME_MARGIN_MM))
+                if len(inside):
+                    k = int(inside[np.argmin(along[inside])])
+            if previous_node is not None and tie > 0:
+                k = _break_tie(tree, ea, eb, score, k, path_mm, previous_node, tie)
     tk = float(t[k])
     node = int(eb[k] if tk >= 0.5 else ea[k])
     point = p[ea[k]] + tk * (p[eb[k]] - p[ea[k]])
@@ -184,12 +206,12 @@ def _lift(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
 
 def _break_tie(tree: VesselTree, ea: NDArray[np.int64], eb: NDArray[np.int64],
                d: NDArray[np.float64], k: int, path_mm: NDArray[np.float64] | None,
-               previous_node: int, tie_px: float) -> int:
-    """The edge among those scoring within ``tie_px`` of the best ``d[k]``. When the best
+               previous_node: int, tie: float) -> int:
+    """The edge among those scoring within ``tie`` of the best ``d[k]``. When the best
     is on a child or the parent of the previous node's branch, it stays (the tip crossing a
     junction); otherwise on the previous node's branch if one ties, else on the branch nearest
     ``previous_node`` along the tree; the best scoring there."""
-    ties = np.flatnonzero(d <= d[k] + tie_px)
+    ties = np.flatnonzero(d <= d[k] + tie)
     if len(ties) == 1:
         return k
     br = tree.branch_ids
@@ -230,21 +252,34 @@ def _onto_ray(camera: Camera, tip_px: NDArray[np.float64], point: NDArray[np.flo
 
 def lift_tip(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
              registration: _Registration | None, *, previous_node: int | None = None,
-             max_travel_mm: float | None = None, params: LiftingParams = _DEFAULT) -> Lifted:
+             max_travel_mm: float | None = None, retracting: bool = False,
+             params: LiftingParams = _DEFAULT) -> Lifted:
     """The tip pixel ``tip_px`` (u, v) lifted onto the centerline edges reachable along the
-    tree within ``max_travel_mm`` (default ``params.max_travel_mm``) of ``previous_node``
-    (None: every edge, as :func:`lift_tip_naive`), ties broken as the module docstring says.
+    tree within ``max_travel_mm`` (default ``params.max_travel_mm``) of ``previous_node``,
+    ties broken as the module docstring says. ``previous_node`` None (a first frame): every
+    edge; the projected tube that holds the tip deepest, unless one that also holds it lies
+    more than ``FIRST_FRAME_MARGIN_MM`` nearer the entry along the tree (then the nearest
+    such).
+    ``retracting``: the robot pulled the wire back since that frame, so the tip can only have
+    gone back along the way it came: the candidates are ``previous_node`` and its ancestors
+    (where two vessels overlap in the image, the one the wire came from).
     ``registration``: anything with
     ``transform`` (4, 4) and ``displacements_mm`` (N, 3), e.g. a RegistrationResult (None:
     the calibrated pose)."""
     if previous_node is None:
-        return _lift(tip_px, tree, camera, registration, None, None, 0.0)
+        return _lift(tip_px, tree, camera, registration,
+                     _path_lengths(tree, tree.root, np.inf), None, 0.0, first=True)
     travel = params.max_travel_mm if max_travel_mm is None else float(max_travel_mm)
     if not np.isfinite(travel) or travel < 0:
         raise InputError(f"must be a finite number >= 0, got {max_travel_mm}",
                          field="max_travel_mm")
-    return _lift(tip_px, tree, camera, registration,
-                 _path_lengths(tree, previous_node, travel), int(previous_node), params.tie_px)
+    path_mm = _path_lengths(tree, previous_node, travel)
+    if retracting:
+        back = np.full(len(tree), np.inf)
+        way = tree.path(tree.root, int(previous_node))
+        back[way] = path_mm[way]
+        path_mm = back
+    return _lift(tip_px, tree, camera, registration, path_mm, int(previous_node), params.tie)
 
 
 def lift_tip_naive(tip_px: ArrayLike, tree: VesselTree, camera: Camera,

@@ -16,7 +16,6 @@ frames: no ground truth.
 
 from __future__ import annotations
 
-import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,12 +25,12 @@ import numpy as np
 from vp3d.interfaces import Frame
 from vp3d.lifting import lift_tip
 from vp3d.methods import Action, Briefing
-from vp3d.perception.guidewire import roi_box
 from vp3d.perception.tracking import TipTracker, TrackerParams
 from vp3d.perception.vessels2d import VesselParams, segment_vessels
 from vp3d.registration import register
 from vp3d.registration.params import RegistrationParams
 from vp3d.strategy import Observation, Strategy
+from vp3d.tip_search import SearchParams, TipSearch, predict_tip_px
 
 __all__ = ["PilotParams", "Pilot"]
 
@@ -46,8 +45,8 @@ class PilotParams:
     ``register_every``: re-register every k-th loop (1: every loop); ``diverged_hold``: loops
     to hold while registration diverges before going on with the last good pose;
     ``border_px``: a tracked end this close to the image border is not taken for the tip (the
-    tip has left the field of view: treated as lost); ``wide_roi_px``: the region searched
-    around the last tip when the tip is not where the map predicted (0: go to the whole frame);
+    tip has left the field of view: treated as lost); ``search``: where the tip is looked for
+    (:class:`~vp3d.tip_search.SearchParams`);
     ``registration``: the registration's parameters (the paper's, with a divergence threshold
     measured on rendered frames)."""
 
@@ -60,15 +59,13 @@ class PilotParams:
     register_every: int = 1
     diverged_hold: int = 1
     border_px: float = 4.0
-    wide_roi_px: int = 192
+    search: SearchParams = SearchParams()
     # With the 2D centerline from real frames, vessels that overlap in the image merge and thin
     # ones vanish: at the true pose only 47-72 % of the projected nodes of the five task views
     # lie within 3 px of it (measured on rendered frames), so the divergence test asks for 40 %.
     registration: RegistrationParams = RegistrationParams(min_inlier_ratio=0.4)
 
     def __post_init__(self) -> None:
-        if self.wide_roi_px % 8 or self.wide_roi_px < 0:
-            raise ValueError("PilotParams.wide_roi_px must be a multiple of 8 (0: off)")
         if not (self.max_travel_mm > 0 and self.lost_retreat_mm >= 0 and self.lost_hold >= 0
                 and self.history >= 0 and self.register_every >= 1):
             raise ValueError("PilotParams: need max_travel_mm > 0, lost_retreat_mm >= 0, "
@@ -81,24 +78,10 @@ class _Timer:
         self._t = time.perf_counter()
 
     def lap(self, name: str) -> None:
+        """Add the time since the last lap to ``name`` (a module may run in several goes)."""
         t = time.perf_counter()
-        self.ms[name] = round((t - self._t) * 1e3, 3)
+        self.ms[name] = round(self.ms.get(name, 0.0) + (t - self._t) * 1e3, 3)
         self._t = t
-
-
-def _on_box_edge(uv, boxes, shape, margin_px: float = 3.0) -> bool:
-    """``uv`` lies within ``margin_px`` of an edge of every box that holds it, and that edge is
-    not the image border (where the wire really may end)."""
-    h, w = shape
-    u, v = float(uv[0]), float(uv[1])
-    for y0, x0, y1, x1 in boxes:
-        if not (x0 <= u < x1 and y0 <= v < y1):
-            continue
-        near = [(u - x0 < margin_px and x0 > 0), (x1 - 1 - u < margin_px and x1 < w),
-                (v - y0 < margin_px and y0 > 0), (y1 - 1 - v < margin_px and y1 < h)]
-        if not any(near):
-            return False
-    return True
 
 
 class Pilot:
@@ -135,7 +118,8 @@ class Pilot:
         self.strategy.reset(tree, self._target_node, np.random.default_rng(self.seed),
                             target_mm=briefing.target_mm)
         choose: Callable | None = getattr(briefing, "click_tip", None)
-        self.tracker = TipTracker(self.tracker_params, choose=choose)
+        self.search = TipSearch(self.segmenter, TipTracker(self.tracker_params, choose=choose),
+                                self.params.search)
         self._transform = np.eye(4)
         self._displacements = np.zeros_like(self._points)
         self._registration = None
@@ -144,10 +128,10 @@ class Pilot:
         self._history: list[np.ndarray] = []
         self._lost = 0
         self._loop = 0
-        self._predicted_px = None
+        self._predicted_px: list[np.ndarray] = []   # where the last command should take the tip
         self._last_translate_mm = 0.0
+        self._sent_mm = 0.0      # the last command's translation (0 before the first)
         self._search_mm, self._search_turns, self._search_dir = 0.0, 0, -1.0
-        self.full_frames = self.wide_frames = 0
         self.loop_log = []
 
     def act(self, frame: Frame) -> Action:
@@ -155,80 +139,48 @@ class Pilot:
         image = frame.image
         vessels = segment_vessels(image, self.vessel_params)
         timer.lap("seg2d")
-        estimate = self._track(image, timer)
+        centres = list(self._predicted_px)
+        if self.tracker.tip_px is not None:
+            centres.append(self.tracker.tip_px)
+        estimate = self.search.find(image, centres, timer)
         registration_ok = self._register(vessels, frame)
         timer.lap("registration")
         obs, estimated = self._observe(estimate.tip_px, frame, registration_ok)
         timer.lap("lifting")
         command = self._decide(obs)
-        self._predicted_px = self._predict_px(command.translate_mm, frame)
+        self._sent_mm = float(command.translate_mm)
+        self._predicted_px = self._predict(command.translate_mm, frame)
         timer.lap("strategy")
         self._loop += 1
         self.loop_log.append({"status": estimate.status, "registration_ok": registration_ok,
-                              "node": self._node, "rule": command.rule})
+                              "node": self._node, "rule": command.rule,
+                              "search": self.search.stage})
         return Action(command.translate_mm, command.rotate_deg, done=command.done,
                       estimated_tip_mm=estimated, timings_ms=timer.ms)
 
     # ------------------------------------------------------------------ steps
-    def _track(self, image, timer: _Timer):
-        """Segment the wire in regions of interest around the map's prediction of where the
-        last command took the tip and around the last tracked tip, and track the endpoint.
-        A wire end on the edge of a region (inside the image) is where the wire leaves the
-        region, not the tip: then segment the whole frame (slow: about 0.5 s on one core)."""
-        centres = [c for c in (self._predicted_px, self.tracker.tip_px) if c is not None]
-        roi_px = getattr(self.segmenter, "roi_px", None)
-        if not centres or roi_px is None:
-            mask = self.segmenter.segment(image, roi_center_px=None)
-            timer.lap("guidewire")
-            estimate = self.tracker.update(mask)
-            timer.lap("tracking")
-            return estimate
-        mask = np.zeros(image.shape, bool)
-        boxes = []
-        for c in centres:
-            mask |= self.segmenter.segment(image, roi_center_px=c)
-            boxes.append(roi_box(c, roi_px, image.shape))
-        timer.lap("guidewire")
-        before = copy.deepcopy(self.tracker)
-        estimate = self.tracker.update(mask)
-        wide = self.params.wide_roi_px
-        if (estimate.tip_px is None or _on_box_edge(estimate.tip_px, boxes, image.shape)) \
-                and wide and hasattr(self.segmenter, "probability"):
-            # The tip went elsewhere than predicted (a wrong branch, a jump): a wide region
-            # around the last tip first, a small fraction of the whole frame's cost.
-            box = roi_box(centres[-1], wide, image.shape)
-            y0, x0, y1, x1 = box
-            mask = np.zeros(image.shape, bool)
-            mask[y0:y1, x0:x1] = (self.segmenter.probability(image[y0:y1, x0:x1])
-                                  > self.segmenter.threshold)
-            self.tracker = copy.deepcopy(before)
-            estimate = self.tracker.update(mask)
-            boxes = [box]
-            self.wide_frames += 1
-        if estimate.tip_px is None or _on_box_edge(estimate.tip_px, boxes, image.shape):
-            self.tracker = before
-            estimate = self.tracker.update(self.segmenter.segment(image, roi_center_px=None))
-            self.full_frames += 1
-        timer.lap("tracking")
-        return estimate
+    @property
+    def tracker(self) -> TipTracker:
+        """The tip track of this episode."""
+        return self.search.tracker
 
-    def _predict_px(self, translate_mm: float, frame: Frame):
-        """The tip's expected pixel after ``translate_mm``: that far along the planned route
-        (forward) or back toward the entry (backward) from the lifted node, projected with the
-        current registration. One command moves the tip ~40 px, more than half the ROI."""
-        tree = self.briefing.tree
+    @property
+    def full_frames(self) -> int:
+        """Whole-frame guidewire segmentations this episode (slow; counted for ``vp3d perf``)."""
+        return self.search.full_frames
+
+    @property
+    def wide_frames(self) -> int:
+        return self.search.wide_frames
+
+    def _predict(self, translate_mm: float, frame: Frame) -> list[np.ndarray]:
+        """Where the tip should be after ``translate_mm`` (see :func:`predict_tip_px`); the
+        last tip when the command did not translate or nothing is known."""
         if self._node is None or self.tracker.tip_px is None:
-            return None
-        end = self._target_node if translate_mm > 0 else tree.root
-        path = tree.path(self._node, end)
-        if len(path) < 2 or translate_mm == 0:
-            return self.tracker.tip_px
-        pts = self._registered_points()[path]
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-        s = min(abs(translate_mm), arc[-1])
-        point = np.array([np.interp(s, arc, pts[:, k]) for k in range(3)])
-        uv = frame.camera.project(point[None])[0]
-        return uv if np.isfinite(uv).all() else self.tracker.tip_px
+            return []
+        return predict_tip_px(self.briefing.tree, self._registered_points(), self._node,
+                              self._target_node, translate_mm, frame.camera,
+                              self.params.search.max_predictions) or [self.tracker.tip_px]
 
     def _registered_points(self) -> np.ndarray:
         if self._registration is None:
@@ -264,7 +216,8 @@ class Pilot:
             return Observation.lost(tip_found=False, registration_ok=registration_ok), None
         lifted = lift_tip(tip_px, self.briefing.tree, frame.camera, self._registration,
                           previous_node=self._node, max_travel_mm=self.params.max_travel_mm
-                          if self._node is not None else None)
+                          if self._node is not None else None,
+                          retracting=self._sent_mm < 0)
         self._node = lifted.node
         tip = np.asarray(lifted.tip_mm, float)   # on the viewing ray, within the lumen
         history = np.array(self._history[-self.params.history:]) if self._history else None

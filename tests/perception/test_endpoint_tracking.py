@@ -1,5 +1,7 @@
 """Skeleton endpoints of wire masks and the tip tracker (synthetic masks, milliseconds)."""
 
+import copy
+
 import cv2
 import numpy as np
 import pytest
@@ -164,3 +166,36 @@ def test_params_are_validated():
         TrackerParams(gate_px=0.0)
     with pytest.raises(ValueError):
         EndpointParams(prune_px=-1)
+
+
+def test_a_wire_cut_by_the_region_is_anchored_there():
+    """Segmented only in a region of interest, the wire's cut end is its proximal side."""
+    m = _wire([(100, 40), (100, 200)])                  # tip at row 40, running down
+    region = np.zeros(SHAPE, bool)
+    region[20:90, 60:140] = True                        # the ROI cuts the wire at row 89
+    w = analyze_wire(m, region=region)
+    assert len(w.endpoints_px) == 2 and w.anchored.all()
+    tip = w.endpoints_px[int(np.argmax(w.along_px))]
+    assert _nearest(tip[None], (100, 40)) <= 2
+    without = analyze_wire(m & region)                  # no region: the guess is the end
+    assert not without.anchored.any()                   # nearest the image border
+
+
+def test_a_short_piece_cut_by_the_region_is_kept():
+    m = _wire([(100, 80), (100, 200)])
+    region = np.zeros(SHAPE, bool)
+    region[20:90, 60:140] = True                        # only ~9 px of wire inside
+    assert len(analyze_wire(m & region).endpoints_px) == 0     # too short for a wire
+    assert len(analyze_wire(m, region=region).endpoints_px) == 2
+    with pytest.raises(ValueError):
+        analyze_wire(m, region=np.ones((10, 10), bool))
+
+
+def test_given_predictions_centre_the_gate():
+    tracker = TipTracker(TrackerParams(gate_px=15.0, max_gate_px=15.0))
+    tracker.update(_wire(_from_bottom((120, 100))))
+    tracker.update(_wire(_from_bottom((120, 80))))       # moving up: velocity predicts ~70
+    back = _wire(_from_bottom((120, 120)))               # the command pulled the wire back
+    assert copy.deepcopy(tracker).update(back).tip_px is None
+    est = tracker.update(back, predicted_px=[(200, 20), (121, 118)])
+    assert est.status == "tracked" and _nearest(est.tip_px[None], (120, 120)) <= 2

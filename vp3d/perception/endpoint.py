@@ -7,6 +7,10 @@ the image or fades). Each candidate also carries its *along-wire distance* from 
 side of its skeleton component (the pixels within ``border_px`` of the image border or, for a
 component that does not reach the border, its endpoint nearest the border): the tip is the
 candidate farthest along the wire, which the tracker uses to (re-)acquire without an operator.
+
+A mask segmented only in regions of interest is cut where the wire leaves them: pass the
+``region`` that was looked at, and its boundary plays the image border's part (a cut end is a
+proximal side, not a tip).
 """
 
 from __future__ import annotations
@@ -36,7 +40,9 @@ class EndpointParams:
     are joined (a gap in the mask; the pieces count as one wire). ``min_length_px``: joined
     pieces with fewer skeleton pixels are dropped (blobs and short strokes are not a wire).
     ``border_px``: skeleton pixels this close to the image border are where the wire leaves
-    the image (its proximal side). Defaults: measured on simulator sequences
+    the image (its proximal side). ``cut_length_px``: the shorter length that suffices for a
+    piece cut by the boundary of the region that was segmented (``analyze_wire(region=)``).
+    Defaults: measured on simulator sequences
     (``experiments/perception_eval.py``); ``prune_px`` = 10 removes Zhang-Suen spurs of
     2-4 px wide masks but also a J tip's hook shorter than that in projection."""
 
@@ -47,10 +53,11 @@ class EndpointParams:
     bridge_px: int = 12
     min_length_px: int = 15
     border_px: int = 3
+    cut_length_px: int = 5
 
     def __post_init__(self) -> None:
         for name in ("close_px", "min_area_px", "prune_px", "prune_rounds", "bridge_px",
-                     "min_length_px", "border_px"):
+                     "min_length_px", "border_px", "cut_length_px"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"EndpointParams.{name} must be an int >= 0, got {v!r}")
@@ -124,12 +131,20 @@ def _prune(skel: np.ndarray, prune_px: int, rounds: int) -> np.ndarray:
     return skel
 
 
-def analyze_wire(mask: object, params: EndpointParams = EndpointParams()) -> WireSkeleton:
+def analyze_wire(mask: object, params: EndpointParams = EndpointParams(),
+                 region: NDArray[np.bool_] | None = None) -> WireSkeleton:
     """Skeleton, endpoint candidates and their along-wire distances of a wire ``mask`` (see
-    the module docstring). An empty mask gives no candidates. ValueError only if ``mask`` is
-    not a 2D bool/numeric array."""
+    the module docstring). ``region``: bool (H, W), where the mask was segmented (None: the
+    whole image); skeleton pixels within ``border_px`` of its boundary count as at the border.
+    An empty mask gives no candidates. ValueError only if ``mask`` (or ``region``) is not a 2D
+    bool/numeric array of the right shape."""
     m = as_mask(mask)
     H, W = m.shape
+    if region is not None:
+        region = as_mask(region)
+        if region.shape != m.shape:
+            raise ValueError(f"region shape {region.shape} != mask shape {m.shape}")
+        m = m & region
     full = np.zeros((H, W), bool)
     none = WireSkeleton(full, np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64),
                         np.zeros(0, bool))
@@ -154,11 +169,21 @@ def analyze_wire(mask: object, params: EndpointParams = EndpointParams()) -> Wir
         return none
     skel = _prune(skeletonize(crop > 0, method="zhang"), params.prune_px, params.prune_rounds)
     graph = _Graph(skel, params.bridge_px)
-    keep = graph.sizes[graph.comp] >= params.min_length_px      # per skeleton pixel
-    ends = graph.ends[keep[graph.ends]]
     rr, cc = graph.rr, graph.cc
     b = params.border_px
     near = (rr + y0 <= b) | (rr + y0 >= H - 1 - b) | (cc + x0 <= b) | (cc + x0 >= W - 1 - b)
+    keep = graph.sizes[graph.comp] >= params.min_length_px      # per skeleton pixel
+    if region is not None:
+        # Outside the region, dilated by border_px: the pixels near the region's boundary.
+        outside = cv2.dilate((~region).astype(np.uint8),
+                             cv2.getStructuringElement(cv2.MORPH_RECT, (2 * b + 1, 2 * b + 1)))
+        cut = outside[rr + y0, cc + x0].astype(bool)
+        near |= cut
+        # A piece the region's boundary cuts is the visible end of a longer wire (a tip just
+        # inside a region after a pull-back), not a speck: it needs only cut_length_px.
+        cut_piece = np.isin(graph.comp, graph.comp[cut])
+        keep |= cut_piece & (graph.sizes[graph.comp] >= params.cut_length_px)
+    ends = graph.ends[keep[graph.ends]]
     along = graph.along(ends, near, (H, W), (y0, x0))
     full[y0:y1, x0:x1][rr[keep], cc[keep]] = True
     pts = np.stack([cc[ends] + x0, rr[ends] + y0], axis=1).astype(np.float64)

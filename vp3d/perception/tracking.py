@@ -99,17 +99,20 @@ class TipTracker:
         self._missed = 0
         self._shape: tuple[int, int] | None = None
 
-    def _wire(self, mask: object) -> WireSkeleton | None:
+    def _wire(self, mask: object, region: object) -> WireSkeleton | None:
         try:
             m = as_mask(mask)
+            r = None if region is None else as_mask(region)
         except ValueError:
             return None
         if self._shape is not None and m.shape != self._shape:
             return None
-        fill = float(m.mean())
+        if r is not None and r.shape != m.shape:
+            return None
+        fill = float(m.mean()) if r is None else float(m[r].mean()) if r.any() else 0.0
         if fill == 0.0 or fill > self.params.max_fill:
             return None
-        wire = analyze_wire(m, self.params.endpoint)
+        wire = analyze_wire(m, self.params.endpoint, region=r)
         self._shape = m.shape
         return wire if len(wire.endpoints_px) else None
 
@@ -126,10 +129,17 @@ class TipTracker:
         self.tip_px, self._missed = tip.copy(), 0
         return TipEstimate(tip.copy(), status, candidates)
 
-    def update(self, mask: object) -> TipEstimate:
-        """One frame's wire mask (bool or numeric (H, W)) -> the tip estimate. Never raises
-        (what the operator callback raises excepted)."""
-        wire = self._wire(mask)
+    def update(self, mask: object, region: object = None,
+               predicted_px: object = None) -> TipEstimate:
+        """One frame's wire mask (bool or numeric (H, W)) -> the tip estimate. ``region``: bool
+        (H, W), where the mask was segmented when that was not the whole frame (regions of
+        interest): the wire's cut ends on its boundary are proximal sides, not tips, and the
+        saturation test counts only inside it. ``predicted_px``: (K, 2) where the caller
+        expects the tip (e.g. from the command it sent, one per branch the tip may take); the
+        gate is then around the nearest of them instead of the constant-velocity prediction.
+        Never raises (what the operator callback raises excepted); a region of the wrong shape
+        gives ``not_found``."""
+        wire = self._wire(mask, region)
         if wire is None:
             return self._miss("not_found", _NONE)
         cands = wire.endpoints_px
@@ -139,9 +149,14 @@ class TipTracker:
             if index is None:
                 return self._miss("not_found", cands)
             return self._take(cands[index], "acquired", cands)
-        predicted = self.tip_px + p.velocity_gain * self._velocity
+        predicted = (self.tip_px + p.velocity_gain * self._velocity)[None]
+        if predicted_px is not None:
+            given = np.asarray(predicted_px, float).reshape(-1, 2)
+            given = given[np.isfinite(given).all(axis=1)]
+            if len(given):
+                predicted = given
         gate = min(p.gate_px * p.gate_growth ** self._missed, p.max_gate_px)
-        d = np.linalg.norm(cands - predicted, axis=1)
+        d = np.linalg.norm(cands[:, None] - predicted[None], axis=2).min(axis=1)
         best = int(np.argmin(d))
         distal = self._distal(wire)
         if d[best] <= gate:

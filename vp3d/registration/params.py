@@ -57,7 +57,9 @@ class RegistrationParams:
     up to ``max_starts``, while the best scores below ``accept_score``) refined to
     ``select_sigma_px`` and the best by the two-sided score at ``select_tol_px`` kept
     (``search_px = 0`` turns the search off). A warm start whose residual exceeds
-    ``warm_shift_px`` first takes one FFT shift; one whose median residual exceeds
+    ``warm_shift_px`` at its ``warm_shift_percentile`` (the median by default: a motion moves
+    most points, while merged or missing vessels put outliers in the tail) first takes one FFT
+    shift; one whose median residual exceeds
     ``cold_residual_px`` is treated as a cold start (from ``init``).
 
     Divergence: a projected data node in view is an inlier when a 2D point lies within
@@ -112,6 +114,7 @@ class RegistrationParams:
     select_sigma_px: float = 4.0
     select_tol_px: float = 4.0
     warm_shift_px: float = 4.0
+    warm_shift_percentile: float = 50.0
     cold_residual_px: float = 24.0
     inlier_px: float = 3.0
     min_inlier_ratio: float = 0.85
@@ -137,8 +140,9 @@ class RegistrationParams:
                 raise InputError(f"must be >= 0, got {value}", field=f.name)
         if self.curvature_floor > 1:
             raise InputError("must be in (0, 1]", field="curvature_floor")
-        if self.warm_percentile > 100:
-            raise InputError("must be in [0, 100]", field="warm_percentile")
+        for name in ("warm_percentile", "warm_shift_percentile"):
+            if getattr(self, name) > 100:
+                raise InputError("must be in [0, 100]", field=name)
         if self.sigma_min_px > self.sigma_max_px:
             raise InputError("must not exceed sigma_max_px", field="sigma_min_px")
         if self.w_magnitude <= 0 and self.lambda_reg > 0:

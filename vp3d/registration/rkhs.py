@@ -135,9 +135,10 @@ def register(points_mm: ArrayLike, parents: ArrayLike, points_px: ArrayLike, cam
     if cold and prm.search_px > 0 and sigma >= prm.search_min_px:
         T, iters = s.global_start(T, lam1)
         sigma = min(prm.select_sigma_px, sigma)
-    elif not cold and prm.search_px > 0 and sigma > prm.warm_shift_px:
-        # A warm frame after a larger motion (breathing): one FFT shift search first, so the
-        # kernel can start narrow.
+    elif not cold and prm.search_px > 0 and float(
+            np.percentile(d0, prm.warm_shift_percentile)) > prm.warm_shift_px:
+        # A warm frame after a larger motion (breathing) moves most points, not just the
+        # outliers in the tail: one FFT shift search first, so the kernel can start narrow.
         T0_warm = T
         T = s.shift(T, min(prm.search_px, 4.0 * sigma))
         uv, view = s.project(T, s.rd0)

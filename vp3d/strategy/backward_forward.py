@@ -228,9 +228,11 @@ class BackwardForward:
         self._path = self._tree.path(obs.tip_node, self.target_node)  # type: ignore[union-attr]
 
     def _on_path(self, obs: Observation) -> bool:
-        """The paper's M(L())."""
-        return bool(self._tree.on_path(obs.tip_mm, self._path,  # type: ignore[union-attr]
-                                       self.params.on_path_tol_mm))
+        """The paper's M(L()): the tip's node lies on the path, or the tip lies within
+        ``on_path_tol_mm`` of the path's centerline. The node test matters in a wide vessel,
+        where a real wire lies against the wall, up to a radius (10 mm in the aorta) off the
+        centerline, while it is still on the path."""
+        return _on(self._tree, obs, self._path, self.params.on_path_tol_mm)
 
     def _c_mm(self) -> float:
         return float(self._rng.uniform(self.params.c_min_mm, self.params.c_max_mm))
@@ -262,3 +264,12 @@ class BackwardForward:
 
     def _after_command(self, obs: Observation, cmd: Command) -> None:
         """Called with every issued command (bookkeeping for subclasses)."""
+
+
+def _on(tree: VesselTree | None, obs: Observation, path: NDArray[np.int64] | None,
+        tol_mm: float) -> bool:
+    """M(.) on ``path`` (see :meth:`BackwardForward._on_path`)."""
+    assert tree is not None and path is not None
+    if np.isin(obs.tip_node, path):
+        return True
+    return bool(tree.on_path(obs.tip_mm, path, tol_mm))

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vp3d.strategy.backward_forward import BackwardForward, BackwardForwardParams
+from vp3d.strategy.backward_forward import BackwardForward, BackwardForwardParams, _on
 from vp3d.strategy.base import Command, Observation, route_arc_mm, route_position
 from vp3d.tree import VesselTree
 
@@ -117,8 +117,7 @@ class VP3DPlus(BackwardForward):
         self._extended = self._extend(self._path)  # type: ignore[arg-type]
 
     def _on_path(self, obs: Observation) -> bool:
-        return bool(self._tree.on_path(obs.tip_mm, self._extended,  # type: ignore[union-attr]
-                                       self.params.on_path_tol_mm))
+        return _on(self._tree, obs, self._extended, self.params.on_path_tol_mm)
 
     def _climb(self, obs: Observation, nodes: NDArray[np.int64]) -> tuple[int, float]:
         """From the tip's node up the parents to the first node in ``nodes``: (node, mm)."""

@@ -1,0 +1,213 @@
+"""Where the pilot looks for the guidewire tip in each frame, cheapest search first.
+
+The SA-UNet costs ~8 ms on a 64 px region of interest but ~0.4 s on a whole 512 x 512 frame on
+one core, so the loop segments small regions where the tip should be: the map predicts where
+the last command took it (:func:`predict_tip_px`: that far along the tree from the lifted node,
+one prediction per branch it may have taken at a fork), and the last tracked tip is the
+fallback. Only when the tip is in none of them does :class:`TipSearch` widen the search, to a
+wide region around the last tip and then the whole frame. A region's boundary counts as the
+image border for the endpoint analysis (a wire cut there is a proximal side, not a tip), and a
+tip found on it means the search was too narrow.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vp3d.geometry import Camera
+from vp3d.perception.guidewire import roi_box
+from vp3d.perception.tracking import TipEstimate, TipTracker
+from vp3d.tree import VesselTree
+
+__all__ = ["SearchParams", "TipSearch", "predict_tip_px"]
+
+Box = tuple[int, int, int, int]
+
+
+class _Laps(Protocol):
+    def lap(self, name: str) -> None: ...
+
+
+@dataclass(frozen=True)
+class SearchParams:
+    """``wide_roi_px``: the region searched around the last tip when the tip is in none of the
+    small ones (0: go to the whole frame); ``full_frame_every``: after a whole-frame search
+    found no tip, the wide and whole-frame searches run only every k-th loop while it stays
+    lost (the small regions every loop); ``max_predictions``: at most this many predicted tip
+    positions (one per branch the tip may take) get a region."""
+
+    wide_roi_px: int = 128
+    full_frame_every: int = 4
+    max_predictions: int = 3
+
+    def __post_init__(self) -> None:
+        if self.wide_roi_px % 8 or self.wide_roi_px < 0:
+            raise ValueError("SearchParams.wide_roi_px must be a multiple of 8 (0: off)")
+        if self.full_frame_every < 1 or self.max_predictions < 1:
+            raise ValueError("SearchParams: need full_frame_every >= 1, max_predictions >= 1")
+
+
+def _on_box_edge(uv, boxes: list[Box], shape: tuple[int, int], margin_px: float = 3.0) -> bool:
+    """``uv`` lies within ``margin_px`` of an edge of every box that holds it, and that edge is
+    not the image border (where the wire really may end)."""
+    h, w = shape
+    u, v = float(uv[0]), float(uv[1])
+    for y0, x0, y1, x1 in boxes:
+        if not (x0 <= u < x1 and y0 <= v < y1):
+            continue
+        near = [(u - x0 < margin_px and x0 > 0), (x1 - 1 - u < margin_px and x1 < w),
+                (v - y0 < margin_px and y0 > 0), (y1 - 1 - v < margin_px and y1 < h)]
+        if not any(near):
+            return False
+    return True
+
+
+def _found(estimate: TipEstimate, boxes: list[Box], shape: tuple[int, int]) -> bool:
+    return estimate.tip_px is not None and not _on_box_edge(estimate.tip_px, boxes, shape)
+
+
+class TipSearch:
+    """The tip search of one episode over ``tracker`` (its state is the track), segmenting
+    with ``segmenter`` (``segment(image, roi_center_px)``, and ``probability(image)`` plus
+    ``threshold`` for the wide region; ``roi_px`` None: whole frames only). Counts the wide
+    and whole-frame searches; ``stage`` names the last search that ran."""
+
+    def __init__(self, segmenter, tracker: TipTracker, params: SearchParams = SearchParams()):
+        self.segmenter, self.tracker, self.params = segmenter, tracker, params
+        self.full_frames = self.wide_frames = 0
+        self.stage = ""
+        self._blind_loops = 0
+
+    def find(self, image: NDArray[np.float32], centres: list[NDArray[np.float64]],
+             timer: _Laps) -> TipEstimate:
+        """The tip in ``image``, searched around ``centres`` (predictions, most likely first,
+        then the last tip) one region at a time, then wider (see the module docstring)."""
+        roi_px = getattr(self.segmenter, "roi_px", None)
+        if not centres or roi_px is None:
+            self.stage = "full"
+            mask = self.segmenter.segment(image, roi_center_px=None)
+            timer.lap("guidewire")
+            estimate = self.tracker.update(mask)
+            timer.lap("tracking")
+            return estimate
+        before = copy.deepcopy(self.tracker)
+        mask = np.zeros(image.shape, bool)
+        region = np.zeros(image.shape, bool)
+        boxes: list[Box] = []
+        for c in centres:
+            box = roi_box(c, roi_px, image.shape)
+            if box in boxes:
+                continue
+            if boxes:
+                self.tracker = copy.deepcopy(before)
+            self.stage = f"roi{len(boxes)}"
+            mask |= self.segmenter.segment(image, roi_center_px=c)
+            timer.lap("guidewire")
+            boxes.append(box)
+            region[box[0]:box[2], box[1]:box[3]] = True
+            estimate = self.tracker.update(mask, region, predicted_px=centres)
+            timer.lap("tracking")
+            if _found(estimate, boxes, image.shape):
+                return estimate
+        if self._blind_loops > 0:
+            # The whole frame showed no tip a moment ago (it has left the view): a miss,
+            # without the slow searches, until the small regions find it again.
+            self.stage = "none"
+            self._blind_loops -= 1
+            self.tracker = before
+            estimate = self.tracker.update(np.zeros(image.shape, bool))
+            timer.lap("tracking")
+            return estimate
+        wide = self.params.wide_roi_px
+        if wide and hasattr(self.segmenter, "probability"):
+            # The tip went elsewhere than predicted (a jump): a wide region around the last
+            # tip, a fraction of the whole frame's cost.
+            box = roi_box(centres[-1], wide, image.shape)
+            self.stage = "wide"
+            y0, x0, y1, x1 = box
+            mask = np.zeros(image.shape, bool)
+            mask[y0:y1, x0:x1] = (self.segmenter.probability(image[y0:y1, x0:x1])
+                                  > self.segmenter.threshold)
+            timer.lap("guidewire")
+            region = np.zeros(image.shape, bool)
+            region[y0:y1, x0:x1] = True
+            self.tracker = copy.deepcopy(before)
+            estimate = self.tracker.update(mask, region, predicted_px=centres)
+            timer.lap("tracking")
+            self.wide_frames += 1
+            if _found(estimate, [box], image.shape):
+                return estimate
+        self.stage = "full"
+        self.tracker = before
+        mask = self.segmenter.segment(image, roi_center_px=None)
+        timer.lap("guidewire")
+        estimate = self.tracker.update(mask, predicted_px=centres)
+        timer.lap("tracking")
+        self.full_frames += 1
+        self._blind_loops = 0 if estimate.tip_px is not None else self.params.full_frame_every - 1
+        return estimate
+
+
+def predict_tip_px(tree: VesselTree, points_mm: NDArray[np.float64], node: int,
+                   target_node: int, translate_mm: float, camera: Camera,
+                   max_predictions: int = 3) -> list[NDArray[np.float64]]:
+    """Where the tip is expected after ``translate_mm`` from the lifted ``node``, most likely
+    first: that far along the tree, on ``points_mm`` (the registered centerline), projected.
+    Backward there is one way (toward the entry); forward, past a fork, the tip may take any
+    child, so every branch gets a prediction, the way to ``target_node`` first. Predictions
+    closer than 16 px to an earlier one are dropped. Empty for ``translate_mm`` 0 (the caller
+    looks where the tip was)."""
+    if translate_mm == 0:
+        return []
+    s = abs(float(translate_mm))
+    if translate_mm < 0:
+        ends = [_along(points_mm[tree.path(node, tree.root)], s)]
+    else:
+        route = tree.path(node, target_node)
+        ends = [_along(points_mm[route], s)] if len(route) > 1 else []
+        branches, back = _forward_paths(tree, node, s)
+        ends += [_along(points_mm[branch], s + back) for branch in branches]
+    out: list[NDArray[np.float64]] = []
+    for point in ends:   # the route's own branch comes again among the branches: dropped here
+        uv = camera.project(point[None])[0]
+        if np.isfinite(uv).all() and all(np.linalg.norm(uv - o) > 16.0 for o in out):
+            out.append(uv)
+    return out[:max_predictions]
+
+
+def _along(pts: NDArray[np.float64], s_mm: float) -> NDArray[np.float64]:
+    """The point ``s_mm`` along the polyline ``pts`` (its end if shorter)."""
+    if len(pts) < 2:
+        return pts[0]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    s = min(s_mm, arc[-1])
+    return np.array([np.interp(s, arc, pts[:, k]) for k in range(3)])
+
+
+def _forward_paths(tree: VesselTree, node: int, s_mm: float, slack_mm: float = 5.0
+                   ) -> tuple[list[NDArray[np.int64]], float]:
+    """Node paths away from the entry, one per branch reached within ``s_mm`` of tree length
+    from ``node`` (a leaf nearer ends its path), all starting about ``slack_mm`` behind it (the
+    lifted node may lie past a fork the tip has not reached), and how far behind they start
+    (mm)."""
+    pts, parents = tree.points_mm, tree.parents
+    start, back = int(node), 0.0
+    while back < slack_mm and parents[start] >= 0:
+        back += float(np.linalg.norm(pts[start] - pts[parents[start]]))
+        start = int(parents[start])
+    paths, stack = [], [([start], -back)]
+    while stack:
+        path, length = stack.pop()
+        children = tree.children(path[-1])
+        if length >= s_mm or len(children) == 0:
+            paths.append(np.asarray(path, np.int64))
+            continue
+        for c in children:
+            c = int(c)
+            stack.append((path + [c], length + float(np.linalg.norm(pts[c] - pts[path[-1]]))))
+    return paths, back
