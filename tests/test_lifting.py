@@ -35,16 +35,20 @@ def crossing():
     return tree, cam, a_nodes, b_nodes
 
 
+def _tip_at_crossing(tree, cam, a_nodes, b_nodes):
+    """A tip on B's projected line near where it crosses A, 1.5 px off A's centerline (a wire
+    against A's wall), so that the nearest projected centerline is B's."""
+    uv_b = cam.project(tree.points_mm[b_nodes])
+    uv_a20 = cam.project(tree.points_mm[int(a_nodes[19])])
+    near = uv_b[np.argmin(np.abs(uv_b[:, 1] - uv_a20[1]) + 50 * (uv_b[:, 1] < 0))]
+    return np.array([near[0], uv_a20[1] + 1.5])
+
+
 def test_constrained_lifting_keeps_the_reachable_branch_at_a_false_intersection(crossing):
     tree, cam, a_nodes, b_nodes = crossing
     a20 = int(a_nodes[19])            # (20, 0, 50)
     prev = int(a_nodes[14])           # (15, 0, 50): the wire came along branch A
-    uv_b = cam.project(tree.points_mm[b_nodes])
-    uv_a20 = cam.project(tree.points_mm[a20])
-    # B's projected line near the crossing; put the tip on it, 1.5 px off A's centerline (a
-    # wire against A's wall), so that the nearest projected centerline is B's.
-    near = uv_b[np.argmin(np.abs(uv_b[:, 1] - uv_a20[1]) + 50 * (uv_b[:, 1] < 0))]
-    tip = np.array([near[0], uv_a20[1] + 1.5])
+    tip = _tip_at_crossing(tree, cam, a_nodes, b_nodes)
     naive = lift_tip_naive(tip, tree, cam, None)
     lifted = lift_tip(tip, tree, cam, None, previous_node=prev, max_travel_mm=20.0)
     branch_a = tree.branch_ids[a20]
@@ -68,11 +72,7 @@ def test_first_frame_lift_takes_the_shorter_way_in_at_a_false_intersection(cross
     """Without an earlier frame, the tip on the crossing of A and B (whose projections cross)
     goes to the vessel nearer the entry along the tree, not to the nearer centerline."""
     tree, cam, a_nodes, b_nodes = crossing
-    uv_b = cam.project(tree.points_mm[b_nodes])
-    a20 = int(a_nodes[19])
-    uv_a20 = cam.project(tree.points_mm[a20])
-    near = uv_b[np.argmin(np.abs(uv_b[:, 1] - uv_a20[1]) + 50 * (uv_b[:, 1] < 0))]
-    tip = np.array([near[0], uv_a20[1] + 1.5])      # on B's centerline, inside A's tube
+    tip = _tip_at_crossing(tree, cam, a_nodes, b_nodes)
     naive = lift_tip_naive(tip, tree, cam, None)
     first = lift_tip(tip, tree, cam, None)
     assert naive.branch_id != first.branch_id
