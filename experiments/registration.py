@@ -106,6 +106,7 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
         oracle = Oracle(tree, ph.target_mm(ph.task(task).target))
         res = res_nr = None
         prev = tree.root
+        sent_mm = 0.0
         k = 0
         try:
             for k in range(cfg.commands):
@@ -132,7 +133,9 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                 # The first frame: the wire is somewhere within 80 mm of the entry.
                 travel = 80.0 if k == 0 else None
                 c0 = time.process_time()
-                con = lift_tip(tip_px, tree, cam, res, previous_node=prev, max_travel_mm=travel)
+                # As the pilot lifts: with the sign of the last command (the robot's own).
+                con = lift_tip(tip_px, tree, cam, res, previous_node=prev, max_travel_mm=travel,
+                               retracting=sent_mm < 0, advancing=sent_mm > 0)
                 times["lift_cpu_ms"].append(1e3 * (time.process_time() - c0))
                 nai = lift_tip_naive(tip_px, tree, cam, res)
                 prev = con.node
@@ -158,7 +161,9 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                     "naive_centerline_err_r":
                         float(np.linalg.norm(nai.point_mm - sim.tip_mm)) / radius,
                     **reg_err})
-                sim.command(*oracle.act(sim.tip_mm, sim.tip_direction))
+                command = oracle.act(sim.tip_mm, sim.tip_direction)
+                sent_mm = float(command[0])
+                sim.command(*command)
         except SimulationError as e:
             print(f"task {task}: simulation stopped after {k} commands ({e})")
         finally:

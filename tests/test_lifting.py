@@ -112,7 +112,7 @@ def test_tip_estimate_lies_on_the_viewing_ray_inside_the_lumen(crossing):
     assert np.linalg.norm(lifted.tip_mm - true_tip) < np.linalg.norm(lifted.point_mm - true_tip)
     # Far outside the lumen in the image, the estimate moves by at most the radius.
     far = lift_tip(tip_px + np.array([0.0, 60.0]), tree, cam, None,
-                   previous_node=int(a_nodes[18]))
+                   previous_node=int(a_nodes[18]), params=LiftingParams(relocate=1e9))
     assert np.linalg.norm(far.tip_mm - far.point_mm) == pytest.approx(3.0)
 
 
@@ -143,3 +143,51 @@ def test_bad_inputs_raise(crossing):
         lift_tip([1.0, 1.0], tree, cam, None, previous_node=len(tree) + 3)
     with pytest.raises(InputError):
         LiftingParams(tie=-1.0)
+
+
+def test_a_tip_outside_every_reachable_tube_is_relocated(crossing):
+    """A wrong previous node (on A) cannot explain a tip far up B: the lifting starts over as on
+    a first frame instead of pinning the estimate to A; with relocation off it stays on A."""
+    tree, cam, a_nodes, b_nodes = crossing
+    far_b = int(b_nodes[-5])                     # high on B's last leg, far from A
+    tip = cam.project(tree.points_mm[far_b])
+    prev = int(a_nodes[30])
+    pinned = lift_tip(tip, tree, cam, None, previous_node=prev,
+                      params=LiftingParams(relocate=1e9))
+    assert pinned.branch_id == tree.branch_ids[prev] and not pinned.relocated
+    assert pinned.score > 1.0
+    lifted = lift_tip(tip, tree, cam, None, previous_node=prev)
+    assert lifted.relocated and lifted.branch_id == tree.branch_ids[far_b]
+    assert lifted.score < 0 and abs(lifted.node - far_b) <= 2
+
+
+def test_after_an_advance_the_tip_is_not_lifted_far_behind_the_previous_node():
+    """An arch seen end-on: a wide trunk up +z, a short arch segment X towards the source
+    (foreshortened), then Y back down, overlapping the trunk in the image. After a push from
+    the end of X, a tip on Y's image (1 mm off its centerline) is lifted onto Y; without the
+    advance it goes to the trunk behind, which holds it deeper in the image."""
+    trunk = _polyline([(0, 0, 0), (0, 0, 60)])
+    x = _polyline([(0, 0, 60), (0, 12, 60)])[1:]
+    w = _polyline([(0, 0, 60), (15, 0, 60)])[1:]        # a side branch: X is a branch of its own
+    y = _polyline([(0, 12, 60), (0, 12, 10)])[1:]
+    s = _polyline([(0, 12, 60), (15, 12, 60)])[1:]
+    pts = np.vstack([[0.0, 0.0, 0.0], trunk, x, w, y, s])
+    n0, nx, nw, ny = 1 + len(trunk), len(x), len(w), len(y)
+    top, x_end = n0 - 1, n0 + nx - 1
+    par = np.concatenate([[-1], np.arange(n0 - 1), [top], n0 + np.arange(nx - 1),
+                          [top], n0 + nx + np.arange(nw - 1),
+                          [x_end], n0 + nx + nw + np.arange(ny - 1),
+                          [x_end], n0 + nx + nw + ny + np.arange(len(s) - 1)])
+    radii = np.full(len(pts), 8.0)
+    radii[n0 + nx:] = 3.0
+    tree = VesselTree.from_arrays(pts, par, radii)
+    cam = Camera.from_carm(1100.0, 800.0, 0.4, 512, 0.0, 0.0, isocenter_mm=(0.0, 0.0, 40.0))
+    prev = x_end - 2                                   # (0, 10, 60)
+    y_nodes = np.arange(n0 + nx + nw, n0 + nx + nw + ny)
+    tip = cam.project(np.array([[1.0, 12.0, 50.0]]))[0]
+    kw = dict(previous_node=prev, max_travel_mm=25.0)
+    held = lift_tip(tip, tree, cam, None, **kw)
+    pushed = lift_tip(tip, tree, cam, None, advancing=True, **kw)
+    assert held.branch_id == tree.branch_ids[10]               # the trunk, 20 mm behind
+    assert pushed.node in set(y_nodes.tolist())
+    assert np.linalg.norm(pushed.point_mm - (0.0, 12.0, 50.0)) < 1.5

@@ -116,8 +116,33 @@ def test_L13_forward_by_c_on_the_path(tree):
     assert 8.0 <= cmd.translate_mm <= 12.0
 
 
-def test_c_is_uniform_in_8_to_12_mm(tree):
+def test_L11_stall_guard_backs_off_a_tip_that_forward_commands_do_not_move(tree):
+    """A tip caught on the path: three forward commands that leave the estimate in place make
+    M(L()) False once (L15), and the count starts over."""
     s = in_forward_phase(tree)
+    rules = [s.step(at(tree, 20)).rule for _ in range(4)]
+    assert rules[:3] == ["L13 forward"] * 3
+    assert rules[3] == "L15 backward and rotate (forward stalled)" and s.state.w == 1
+    moving = in_forward_phase(tree)    # 4 mm per command: more than forward_stall_mm
+    assert all(moving.step(at(tree, 16 + 4 * k)).rule == "L13 forward" for k in range(8))
+    off = in_forward_phase(tree, params=BackwardForwardParams(forward_stall_loops=0))
+    assert all(off.step(at(tree, 20)).rule == "L13 forward" for _ in range(8))
+
+
+def test_L11_junction_a_tip_arriving_just_past_the_fork_on_the_other_branch_is_pushed_on(tree):
+    """3 mm into the wrong branch B (radius 3 mm; 2.6 mm off A's centerline, beyond
+    on_path_tol_mm) after a push from the path: still in the junction, so L13; 8 mm in: off the
+    path (L15); back at 3 mm after that backward: M(L()) alone decides, so off again."""
+    s = in_forward_phase(tree, node=36)
+    assert s.step(at(tree, B_START + 2)).rule == "L13 forward"
+    assert s.step(at(tree, B_START + 7)).rule == "L15 backward and rotate"
+    assert s.step(at(tree, B_START + 2)).rule == "L15 backward and rotate"
+    off = in_forward_phase(tree, params=BackwardForwardParams(on_path_fork_radii=0.0), node=36)
+    assert off.step(at(tree, B_START + 2)).rule == "L15 backward and rotate"
+
+
+def test_c_is_uniform_in_8_to_12_mm(tree):
+    s = in_forward_phase(tree, params=BackwardForwardParams(forward_stall_loops=0))
     c = np.array([s.step(at(tree, 12 + k % 20)).translate_mm for k in range(400)])
     assert c.min() >= 8.0 and c.max() <= 12.0
     assert c.min() < 8.3 and c.max() > 11.7 and abs(c.mean() - 10.0) < 0.3

@@ -6,7 +6,8 @@ vessels cross in the image but not in 3D (a false intersection) the nearest proj
 lie on the wrong vessel. :func:`lift_tip` therefore only considers the edges the wire could
 have reached since the last frame: those whose nodes lie within ``max_travel_mm`` of path
 length along the tree from ``previous_node`` (the wire moves along the lumen, not across the
-image); after a retraction only the way the wire came (the previous node's ancestors). Among
+image); after a retraction only the way the wire came (the previous node's ancestors), after an
+advance none that lie more than a little behind it (``back_slack_mm``). Among
 those it takes the edge whose projected tube holds the tip deepest, as a fraction of the
 projected radius (distance to the projected centerline over the projected radius, minus 1: the
 2D analogue of :meth:`VesselTree.containing_node`, scaled so that a narrow branch inside a wide
@@ -17,7 +18,8 @@ parent (the tip passing a junction) keeps the best score. On a first frame (no p
 a tube nearer the entry by more than ``FIRST_FRAME_MARGIN_MM`` of tree length wins over the
 deepest (the shorter way in). The reported node is then the one whose tube holds the 3D
 estimate deepest, when reachable (so junctions are labelled as the tree labels them), else the
-edge's end nearest the lifted point.
+edge's end nearest the lifted point. When no reachable edge holds the tip (a score above
+``relocate``), an earlier lifting went astray and the tip is lifted again as on a first frame.
 :func:`lift_tip_naive` is the unconstrained nearest point, for comparison. Both are pure and
 vectorised (one pass over the edges plus a bounded Dijkstra on the tree).
 
@@ -29,6 +31,7 @@ along the ray stays the centerline's.
 
 from __future__ import annotations
 
+import dataclasses
 import weakref
 from dataclasses import dataclass
 from typing import Protocol
@@ -57,13 +60,19 @@ class LiftingParams:
     whose score (the tip's distance from the projected centerline as a fraction of the
     projected radius, minus 1) is within this of the best still compete (then the previous
     branch wins unless the best is a child or the parent of it); 2 radii, measured with the
-    score on the physics world (see ``_lift``)."""
+    score on the physics world (see ``_lift``). ``relocate``: when even the best reachable
+    edge scores worse than this (the tip lies outside every reachable tube by this many
+    projected radii), the previous node was wrong and the tip is lifted as on a first frame.
+    ``back_slack_mm``: after an advance, how far back toward the entry the tip may still have
+    gone (see ``lift_tip(advancing=)``)."""
 
     max_travel_mm: float = 20.0
     tie: float = 2.0
+    relocate: float = 1.0
+    back_slack_mm: float = 8.0
 
     def __post_init__(self) -> None:
-        for name in ("max_travel_mm", "tie"):
+        for name in ("max_travel_mm", "tie", "relocate", "back_slack_mm"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise InputError(f"must be a finite number >= 0, got {value}", field=name)
@@ -78,7 +87,10 @@ class Lifted:
     ``distance_px`` from the 2D tip to the projected centerline, ``branch_id`` of ``node``,
     ``n_candidates`` nodes that were allowed; ``tip_mm`` (3,) the 3D tip estimate (tree frame):
     ``point_mm`` moved to the viewing ray through the tip pixel (see the module docstring);
-    ``tip_registered_mm`` the same in the registered frame."""
+    ``tip_registered_mm`` the same in the registered frame; ``score``: the chosen edge's
+    distance to the tip over its projected radius, minus 1 (< 0: the tip is inside its
+    projected tube; the naive lifting reports it too); ``relocated``: the reachable edges
+    could not explain the tip and it was lifted as on a first frame."""
 
     node: int
     point_mm: NDArray[np.float64]
@@ -88,6 +100,8 @@ class Lifted:
     n_candidates: int
     tip_mm: NDArray[np.float64]
     tip_registered_mm: NDArray[np.float64]
+    score: float = float("nan")
+    relocated: bool = False
 
 
 # On a first frame, a tube holding the tip this much nearer the entry (along the tree) than the
@@ -115,6 +129,26 @@ def _path_lengths(tree: VesselTree, node: int, max_travel_mm: float) -> NDArray[
     if not 0 <= int(node) < len(tree):
         raise InputError(f"node {node} outside [0, {len(tree) - 1}]", field="previous_node")
     return csgraph.dijkstra(_graph(tree), directed=False, indices=int(node), limit=max_travel_mm)
+
+
+_ROOT_MM: weakref.WeakKeyDictionary[VesselTree, NDArray[np.float64]] = \
+    weakref.WeakKeyDictionary()
+
+
+def _from_root_mm(tree: VesselTree) -> NDArray[np.float64]:
+    d = _ROOT_MM.get(tree)
+    if d is None:
+        d = csgraph.dijkstra(_graph(tree), directed=False, indices=tree.root)
+        _ROOT_MM[tree] = d
+    return d
+
+
+def _back_mm(tree: VesselTree, node: int, path_mm: NDArray[np.float64]) -> NDArray[np.float64]:
+    """For every node, how far back towards the entry (mm of tree length) the way from
+    ``node`` to it goes before it turns away again: the distance from ``node`` up to their
+    lowest common ancestor (``path_mm``: tree distances from ``node``)."""
+    root = _from_root_mm(tree)
+    return 0.5 * (path_mm + root[int(node)] - root)
 
 
 def reachable_nodes(tree: VesselTree, node: int, max_travel_mm: float) -> NDArray[np.int64]:
@@ -157,11 +191,18 @@ def _lift(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
         i = int(nodes[np.argmin(np.linalg.norm(uv[nodes] - tip, axis=1))])
         ea, eb, t, d, k = np.array([i]), np.array([i]), np.zeros(1), \
             np.array([np.linalg.norm(uv[i] - tip)]), 0
+        r_px = camera.K[0, 0] * tree.radii_mm[i] / max(float(camera.depth_mm(reg[i][None])[0]),
+                                                       1e-6)
+        score = d / max(r_px, 1e-6) - 1.0
     else:
         a, b = uv[ea], uv[eb]
         seg = b - a
         t = np.clip(((tip - a) * seg).sum(1) / np.maximum((seg * seg).sum(1), 1e-12), 0.0, 1.0)
         d = np.linalg.norm(a + t[:, None] * seg - tip, axis=1)
+        depth = camera.depth_mm(reg[ea] + t[:, None] * (reg[eb] - reg[ea]))
+        r_mm = tree.radii_mm[ea] * (1 - t) + tree.radii_mm[eb] * t
+        r_px = np.maximum(camera.K[0, 0] * r_mm / np.maximum(depth, 1e-6), 1e-6)
+        score = d / r_px - 1.0
         if path_mm is None:
             k = int(np.argmin(d))
         else:
@@ -171,10 +212,6 @@ def _lift(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
             # inside a wide vessel's shadow must still be able to win (an absolute depth in
             # px always favours the wide vessel). Measured on the physics world, 3 seeds x 5
             # tasks: the pilot reached 8 of 15 with this score, 6 with the absolute one.
-            depth = camera.depth_mm(reg[ea] + t[:, None] * (reg[eb] - reg[ea]))
-            r_mm = tree.radii_mm[ea] * (1 - t) + tree.radii_mm[eb] * t
-            r_px = np.maximum(camera.K[0, 0] * r_mm / np.maximum(depth, 1e-6), 1e-6)
-            score = d / r_px - 1.0
             k = int(np.argmin(score))
             if first:
                 # No earlier frame: a tube that holds the tip and lies much nearer the entry
@@ -201,7 +238,7 @@ def _lift(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
         if np.isfinite(path_mm[inside]):
             node = inside
     return Lifted(node, point, point_reg, float(d[k]), int(tree.branch_ids[node]), n_cand,
-                  tip_tree, tip_reg)
+                  tip_tree, tip_reg, float(score[k]))
 
 
 def _break_tie(tree: VesselTree, ea: NDArray[np.int64], eb: NDArray[np.int64],
@@ -253,7 +290,7 @@ def _onto_ray(camera: Camera, tip_px: NDArray[np.float64], point: NDArray[np.flo
 def lift_tip(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
              registration: _Registration | None, *, previous_node: int | None = None,
              max_travel_mm: float | None = None, retracting: bool = False,
-             params: LiftingParams = _DEFAULT) -> Lifted:
+             advancing: bool = False, params: LiftingParams = _DEFAULT) -> Lifted:
     """The tip pixel ``tip_px`` (u, v) lifted onto the centerline edges reachable along the
     tree within ``max_travel_mm`` (default ``params.max_travel_mm``) of ``previous_node``,
     ties broken as the module docstring says. ``previous_node`` None (a first frame): every
@@ -263,6 +300,10 @@ def lift_tip(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
     ``retracting``: the robot pulled the wire back since that frame, so the tip can only have
     gone back along the way it came: the candidates are ``previous_node`` and its ancestors
     (where two vessels overlap in the image, the one the wire came from).
+    ``advancing``: the robot pushed the wire since that frame, so the tip has not gone back
+    towards the entry by more than ``params.back_slack_mm`` (the slack of a wire that buckles
+    or whose J tip flips): nodes whose way from ``previous_node`` first goes back farther are
+    dropped (where the ascending and descending aorta overlap in the image, the one ahead).
     ``registration``: anything with
     ``transform`` (4, 4) and ``displacements_mm`` (N, 3), e.g. a RegistrationResult (None:
     the calibrated pose)."""
@@ -279,7 +320,17 @@ def lift_tip(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
         way = tree.path(tree.root, int(previous_node))
         back[way] = path_mm[way]
         path_mm = back
-    return _lift(tip_px, tree, camera, registration, path_mm, int(previous_node), params.tie)
+    elif advancing:
+        path_mm = np.where(_back_mm(tree, int(previous_node), path_mm) <= params.back_slack_mm,
+                           path_mm, np.inf)
+    lifted = _lift(tip_px, tree, camera, registration, path_mm, int(previous_node), params.tie)
+    if lifted.score > params.relocate:
+        # No reachable vessel holds the tip: an earlier lifting went astray (or the wire
+        # jumped), and staying inside its window would never recover.
+        fresh = lift_tip(tip_px, tree, camera, registration, params=params)
+        if fresh.score < lifted.score:
+            return dataclasses.replace(fresh, relocated=True)
+    return lifted
 
 
 def lift_tip_naive(tip_px: ArrayLike, tree: VesselTree, camera: Camera,

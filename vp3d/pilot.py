@@ -217,7 +217,7 @@ class Pilot:
         lifted = lift_tip(tip_px, self.briefing.tree, frame.camera, self._registration,
                           previous_node=self._node, max_travel_mm=self.params.max_travel_mm
                           if self._node is not None else None,
-                          retracting=self._sent_mm < 0)
+                          retracting=self._sent_mm < 0, advancing=self._sent_mm > 0)
         self._node = lifted.node
         tip = np.asarray(lifted.tip_mm, float)   # on the viewing ray, within the lumen
         history = np.array(self._history[-self.params.history:]) if self._history else None

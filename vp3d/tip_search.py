@@ -8,6 +8,13 @@ fallback. Only when the tip is in none of them does :class:`TipSearch` widen the
 wide region around the last tip and then the whole frame. A region's boundary counts as the
 image border for the endpoint analysis (a wire cut there is a proximal side, not a tip), and a
 tip found on it means the search was too narrow.
+
+A tip found in a region is trusted only if its piece of wire leaves the region at one place
+(the shaft). A piece that leaves at two or more continues beyond the region on both sides: the
+found end is mid-wire, typically the apex of a J tip that has folded back so that its end lies
+across the shaft in projection. The search then follows the wire: a region is added at each
+place it leaves (``follow_rois`` at most), and the tracker, which prefers the end farthest along
+the wire, decides again on the larger mask.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ import copy
 from dataclasses import dataclass
 from typing import Protocol
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -24,7 +32,7 @@ from vp3d.perception.guidewire import roi_box
 from vp3d.perception.tracking import TipEstimate, TipTracker
 from vp3d.tree import VesselTree
 
-__all__ = ["SearchParams", "TipSearch", "predict_tip_px"]
+__all__ = ["SearchParams", "TipSearch", "predict_tip_px", "wire_exits"]
 
 Box = tuple[int, int, int, int]
 
@@ -39,17 +47,21 @@ class SearchParams:
     small ones (0: go to the whole frame); ``full_frame_every``: after a whole-frame search
     found no tip, the wide and whole-frame searches run only every k-th loop while it stays
     lost (the small regions every loop); ``max_predictions``: at most this many predicted tip
-    positions (one per branch the tip may take) get a region."""
+    positions (one per branch the tip may take) get a region; ``follow_rois``: at most this many
+    regions added to follow a wire that leaves the region of its found end at two or more
+    places (see the module docstring; 0: off)."""
 
     wide_roi_px: int = 128
     full_frame_every: int = 4
     max_predictions: int = 3
+    follow_rois: int = 3
 
     def __post_init__(self) -> None:
         if self.wide_roi_px % 8 or self.wide_roi_px < 0:
             raise ValueError("SearchParams.wide_roi_px must be a multiple of 8 (0: off)")
-        if self.full_frame_every < 1 or self.max_predictions < 1:
-            raise ValueError("SearchParams: need full_frame_every >= 1, max_predictions >= 1")
+        if self.full_frame_every < 1 or self.max_predictions < 1 or self.follow_rois < 0:
+            raise ValueError("SearchParams: need full_frame_every >= 1, max_predictions >= 1, "
+                             "follow_rois >= 0")
 
 
 def _on_box_edge(uv, boxes: list[Box], shape: tuple[int, int], margin_px: float = 3.0) -> bool:
@@ -71,6 +83,36 @@ def _found(estimate: TipEstimate, boxes: list[Box], shape: tuple[int, int]) -> b
     return estimate.tip_px is not None and not _on_box_edge(estimate.tip_px, boxes, shape)
 
 
+_RING = np.ones((3, 3), np.uint8)
+_MERGE = np.ones((7, 7), np.uint8)
+
+
+def wire_exits(mask: NDArray[np.bool_], region: NDArray[np.bool_], tip_px
+               ) -> list[NDArray[np.float64]]:
+    """The places (u, v), farthest from ``tip_px`` first, where the piece of ``mask`` that
+    holds ``tip_px`` leaves ``region`` (its boundary, or the image border); exits closer than
+    a few px are one. Empty when no mask pixel lies within 3 px of ``tip_px``."""
+    ys, xs = np.nonzero(region)
+    if len(ys) == 0:
+        return []
+    y0, x0, y1, x1 = ys.min(), xs.min(), ys.max() + 1, xs.max() + 1
+    reg = region[y0:y1, x0:x1].astype(np.uint8)
+    sub = (mask[y0:y1, x0:x1] & region[y0:y1, x0:x1]).astype(np.uint8)
+    _, labels = cv2.connectedComponents(sub, connectivity=8)
+    u, v = int(round(float(tip_px[0]))) - x0, int(round(float(tip_px[1]))) - y0
+    window = labels[max(v - 3, 0):v + 4, max(u - 3, 0):u + 4]
+    if not (window > 0).any():
+        return []
+    piece = np.bincount(window[window > 0]).argmax()
+    # Outside the crop is outside the region (or the image): erode with a zero border.
+    inner = cv2.erode(reg, _RING, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    on_ring = ((labels == piece) & (reg > inner)).astype(np.uint8)
+    n, groups, _, centres = cv2.connectedComponentsWithStats(cv2.dilate(on_ring, _MERGE), 8)
+    out = [np.array([c[0] + x0, c[1] + y0], float) for c in centres[1:n]]
+    tip = np.asarray(tip_px, float)
+    return sorted(out, key=lambda e: -float(np.linalg.norm(e - tip)))
+
+
 class TipSearch:
     """The tip search of one episode over ``tracker`` (its state is the track), segmenting
     with ``segmenter`` (``segment(image, roi_center_px)``, and ``probability(image)`` plus
@@ -79,7 +121,7 @@ class TipSearch:
 
     def __init__(self, segmenter, tracker: TipTracker, params: SearchParams = SearchParams()):
         self.segmenter, self.tracker, self.params = segmenter, tracker, params
-        self.full_frames = self.wide_frames = 0
+        self.full_frames = self.wide_frames = self.followed_frames = 0
         self.stage = ""
         self._blind_loops = 0
 
@@ -113,7 +155,8 @@ class TipSearch:
             estimate = self.tracker.update(mask, region, predicted_px=centres)
             timer.lap("tracking")
             if _found(estimate, boxes, image.shape):
-                return estimate
+                return self._follow(image, mask, region, boxes, centres, before, estimate,
+                                    timer)
         if self._blind_loops > 0:
             # The whole frame showed no tip a moment ago (it has left the view): a miss,
             # without the slow searches, until the small regions find it again.
@@ -150,6 +193,40 @@ class TipSearch:
         timer.lap("tracking")
         self.full_frames += 1
         self._blind_loops = 0 if estimate.tip_px is not None else self.params.full_frame_every - 1
+        return estimate
+
+
+    def _follow(self, image, mask, region, boxes: list[Box], centres, before: TipTracker,
+                estimate: TipEstimate, timer: _Laps) -> TipEstimate:
+        """Follow the wire of a found end that leaves its regions at two or more places (see
+        the module docstring); the last estimate found, the given one if none is."""
+        roi_px = self.segmenter.roi_px
+        added = 0
+        while added < self.params.follow_rois:
+            exits = wire_exits(mask, region, estimate.tip_px)
+            if len(exits) < 2:
+                break
+            fresh = [e for e in exits if roi_box(e, roi_px, image.shape) not in boxes]
+            if not fresh:
+                break
+            if added == 0:
+                self.followed_frames += 1
+            for e in fresh[:self.params.follow_rois - added]:
+                box = roi_box(e, roi_px, image.shape)
+                mask |= self.segmenter.segment(image, roi_center_px=e)
+                boxes.append(box)
+                region[box[0]:box[2], box[1]:box[3]] = True
+                added += 1
+            timer.lap("guidewire")
+            self.stage = "follow"
+            kept = self.tracker
+            self.tracker = copy.deepcopy(before)
+            again = self.tracker.update(mask, region, predicted_px=centres)
+            timer.lap("tracking")
+            if not _found(again, boxes, image.shape):
+                self.tracker = kept
+                break
+            estimate = again
         return estimate
 
 

@@ -31,6 +31,17 @@ Where the listing is silent or ambiguous we chose (each choice names its line):
 * **L5, stall guard (added)**: a tip at the insertion limit cannot back off the path, and the
   listing would repeat L5 forever. A backward command that moved the estimate less than
   ``stall_mm`` counts as "off the path" at L4 (go on to L6).
+* **L11, stall guard (added)**: a tip caught on a carina or a wall does not move however far
+  the robot pushes, and the listing would repeat L13 forever (the estimate stays on the path).
+  After ``forward_stall_loops`` forward commands in a row that each moved the estimate less
+  than ``forward_stall_mm`` (a few mm: the lifted estimate jitters by 1-3 mm in a still
+  frame), M(L()) counts as False once (L15: back off and roll).
+* **L11, junction (added)**: a tip that arrives at a fork on the path (the last command was a
+  forward one from on the path) and is lifted onto the first ``on_path_fork_radii`` radii of
+  the other branch lies in the junction, where the J tip still presses the ostium's rim; it
+  counts as on the path, so the push goes on (backing off there would never let the tip drop
+  into a shallow ostium such as the left subclavian's). A tip that goes on into the wrong
+  branch leaves the junction a command later; after a backward command the test is M(L()).
 * **L8-L10 then L11**: the listing falls through to L11 with the new path, whose first node is
   the tip, so L13/L14 would push the wire deeper into the wrong branch before the backward phase
   starts. By default the loop instead re-enters L3 with ``Flag_back`` set (so the redo begins
@@ -70,8 +81,14 @@ class BackwardForwardParams:
     ``backward_mm``: the constant step of L5/L6; ``rotate_step_deg``: one roll step ("1" in
     L14/L15; 30 degrees as the ground-truth oracle's step); ``on_path_tol_mm``: M(.)'s distance
     to the path's centerline (the lifted tip lies on a centerline, so 2 mm tells a wrong branch
-    after a few mm); ``stall_mm``: a backward command that moved the tip less than this has hit
-    the insertion limit; ``literal_replan``: fall through L10 to L11 as printed.
+    after a few mm); ``on_path_fork_radii``: a tip arriving on another branch, less than this
+    many radii of the fork (along the tree) past where it leaves the path, is still in the
+    junction (0: off; see the L11 junction rule); ``stall_mm``: a backward command that
+    moved the tip less than this has hit
+    the insertion limit; ``forward_stall_loops`` forward commands in a row that each moved the
+    estimate less than ``forward_stall_mm`` make the tip count as off the path once (0: off;
+    see the L11 stall guard);
+    ``literal_replan``: fall through L10 to L11 as printed.
     """
 
     w_th: int = 3
@@ -81,18 +98,22 @@ class BackwardForwardParams:
     backward_mm: float = 10.0
     rotate_step_deg: float = 30.0
     on_path_tol_mm: float = 2.0
+    on_path_fork_radii: float = 1.0
     stall_mm: float = 1.0
+    forward_stall_loops: int = 3
+    forward_stall_mm: float = 3.0
     literal_replan: bool = False
 
     def __post_init__(self) -> None:
         for name in ("r_th_mm", "c_min_mm", "c_max_mm", "backward_mm", "rotate_step_deg",
-                     "on_path_tol_mm", "stall_mm"):
+                     "on_path_tol_mm", "on_path_fork_radii", "stall_mm", "forward_stall_mm"):
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"{type(self).__name__}.{name} must be finite and >= 0, "
                                  f"got {value}")
-        if self.w_th < 0:
-            raise ValueError(f"{type(self).__name__}.w_th must be >= 0, got {self.w_th}")
+        if self.w_th < 0 or self.forward_stall_loops < 0:
+            raise ValueError(f"{type(self).__name__}: w_th and forward_stall_loops must be "
+                             f">= 0, got {self.w_th}, {self.forward_stall_loops}")
         if self.c_max_mm < self.c_min_mm:
             raise ValueError(f"{type(self).__name__}.c_max_mm must be >= c_min_mm")
 
@@ -142,6 +163,8 @@ class BackwardForward:
         self._replan_pending = False
         self._last_tip_mm: NDArray[np.float64] | None = None
         self._last_was_l5 = False
+        self._last_was_forward = False
+        self._forward_stalls = 0
 
     @property
     def state(self) -> StrategyState:
@@ -175,6 +198,7 @@ class BackwardForward:
         else:
             cmd = self._forward_phase(obs)
         self._last_was_l5 = cmd.rule.endswith("L5 backward")
+        self._last_was_forward = " forward" in cmd.rule and cmd.translate_mm > 0
         self._last_tip_mm = obs.tip_mm
         self._after_command(obs, cmd)
         return cmd
@@ -202,6 +226,17 @@ class BackwardForward:
                 return Command(cmd.translate_mm, cmd.rotate_deg, rule=f"L9-10 replan, {cmd.rule}")
             prefix = "L9-10 replan, "
         on = self._on_path(obs)                                                    # L11
+        if (not on and p.on_path_fork_radii and self._flag_on_path_last
+                and self._last_was_forward):
+            on = _within_fork(self._tree, int(obs.tip_node), self._path, p.on_path_fork_radii)
+        stalled = False
+        if on and self._last_was_forward and p.forward_stall_loops:
+            moved = float(np.linalg.norm(obs.tip_mm - self._last_tip_mm))
+            self._forward_stalls = self._forward_stalls + 1 if moved < p.forward_stall_mm else 0
+            if self._forward_stalls >= p.forward_stall_loops:
+                on, stalled, self._forward_stalls = False, True, 0
+        elif not on or not self._last_was_forward:
+            self._forward_stalls = 0
         if on:
             self._w = 0                                                            # L12
             if self._flag_on_path_last:
@@ -212,7 +247,8 @@ class BackwardForward:
                               rule=prefix + "L14 forward and rotate")
         else:
             cmd = Command(-self._retreat_mm(obs), self._rotate_deg(obs, "L15"),
-                          rule=prefix + "L15 backward and rotate")
+                          rule=prefix + "L15 backward and rotate"
+                          + (" (forward stalled)" if stalled else ""))
             self._w += 1
         self._flag_on_path_last = on
         return cmd
@@ -273,3 +309,14 @@ def _on(tree: VesselTree | None, obs: Observation, path: NDArray[np.int64] | Non
     if np.isin(obs.tip_node, path):
         return True
     return bool(tree.on_path(obs.tip_mm, path, tol_mm))
+
+
+def _within_fork(tree: VesselTree, node: int, path: NDArray[np.int64], radii: float) -> bool:
+    """``node`` lies off ``path`` but less than ``radii`` radii of the fork (along the tree)
+    past the path node where its branch leaves the path: still inside the junction."""
+    forks = [tree.lowest_common_ancestor(node, int(end)) for end in (path[0], path[-1])]
+    forks = [f for f in forks if f != node and np.isin(f, path)]
+    if not forks:
+        return False
+    fork = max(forks, key=lambda f: tree.depth[f])
+    return tree.path_length_mm(tree.path(fork, node)) <= radii * float(tree.radii_mm[fork])
