@@ -301,6 +301,8 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "results/perception/classic.md"))
     ap.add_argument("--quick", action="store_true", help="one noise seed, 3 variants, 1 seed")
     ap.add_argument("--fit", action="store_true", help="fit and print the vessel weights only")
+    ap.add_argument("--saunet", action="store_true",
+                    help="also track on the shipped SA-UNet's whole-frame masks (~0.4 s a frame)")
     args = ap.parse_args()
     cfg = EvalConfig()
     if args.quick:
@@ -323,13 +325,24 @@ def main() -> None:
     noisy = tracking_eval(sequences, TruthSegmenter(sequences,
                                                     np.random.default_rng(cfg.degrade_seed)),
                           cfg.tracker)
+    net = None
+    if args.saunet:
+        import torch
+
+        from vp3d.perception.guidewire import GuidewireSegmenter
+
+        torch.set_num_threads(1)
+        segmenter = GuidewireSegmenter()
+        net = tracking_eval(sequences, lambda image: segmenter.segment(image), cfg.tracker)
+        print(f"[saunet] {time.time() - t0:.0f} s")
     per_task = {t: tracking_eval([s for s in sequences if s.task == t],
                                  TruthSegmenter(sequences), cfg.tracker) for t in cfg.track_tasks}
     # The five task views' frames (every 5th of each sequence), in time order.
     bench = bench_classic([[(r.image, r.wire_mask) for r in s.frames[::5]] for s in sequences])
     lines = ["# Classical perception on simulator frames", "",
              "Written by `experiments/perception_eval.py`"
-             + (" --quick" if args.quick else "") + ". Config:", "",
+             + (" --quick" if args.quick else "") + (" --saunet" if args.saunet else "")
+             + ". Config:", "",
              f"```\n{asdict(cfg)}\n```", "",
              "## 2D vessel segmentation (Dice vs `vessel_mask`)", ""]
     lines += _vessel_table(rows)
@@ -344,6 +357,8 @@ def main() -> None:
               "| wire mask | frames | median px | p95 px | max px | lost rate | wrong (>10 px) |",
               "|---|---|---|---|---|---|---|"]
     table = [("ground truth", truth), ("degraded", noisy)]
+    if net is not None:
+        table.append(("SA-UNet (shipped), whole frame", net))
     table += [(f"ground truth, task {t}", r) for t, r in per_task.items()]
     for name, res in table:
         for subset in ("all", "visible"):
