@@ -103,7 +103,8 @@ def test_commands_and_frames_match_the_simulated_world(servers, phantom):
     from vp3d.sim import KinematicWorld
 
     kinematic_server = servers["replay"].ready()
-    config = RosConfig(max_translate_mm=60.0, watchdog_s=10.0)
+    # Generous timeouts: this test checks content, not latency (CI machines may be loaded).
+    config = RosConfig(max_translate_mm=60.0, watchdog_s=10.0, frame_timeout_s=30.0)
     backend = RosBackend(kinematic_server.url, config)
     world = KinematicWorld(phantom, 2, seed=3)       # the server's world, replayed here
     # serve-sim --task first brings the wire into the task's view, as the harness does.

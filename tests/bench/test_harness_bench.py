@@ -54,14 +54,17 @@ def _bench(out, *extra, env=ENV):
 
 
 def test_bench_resume_and_sigint(tmp_path):
+    # Enough trials that the run cannot finish between the first episode and the signal,
+    # even when this test's polling is starved on a loaded machine.
+    n = 10
     full = tmp_path / "full"
-    subprocess.run(_bench(full, "--trials", "4"), env=ENV, check=True, capture_output=True)
+    subprocess.run(_bench(full, "--trials", str(n)), env=ENV, check=True, capture_output=True)
     ref = (full / "table.md").read_text()
     rows = [json.loads(x) for x in (full / "episodes.jsonl").read_text().splitlines()]
-    assert sorted(r["seed"] for r in rows) == [0, 1, 2, 3]
+    assert sorted(r["seed"] for r in rows) == list(range(n))
 
     part = tmp_path / "part"
-    proc = subprocess.Popen(_bench(part, "--trials", "4"), env=ENV, stdout=subprocess.PIPE,
+    proc = subprocess.Popen(_bench(part, "--trials", str(n)), env=ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE)
     log = part / "episodes.jsonl"
     deadline = time.time() + 120
@@ -71,13 +74,13 @@ def test_bench_resume_and_sigint(tmp_path):
     proc.wait(timeout=60)
     assert proc.returncode != 0
     done = log.read_text().count("\n")
-    assert 1 <= done < 4
-    res = subprocess.run(_bench(part, "--trials", "4", "--resume"), env=ENV,
+    assert 1 <= done < n
+    res = subprocess.run(_bench(part, "--trials", str(n), "--resume"), env=ENV,
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert f"{done} resumed" in res.stdout
     rows = [json.loads(x) for x in log.read_text().splitlines()]
-    assert sorted(r["seed"] for r in rows) == [0, 1, 2, 3]
+    assert sorted(r["seed"] for r in rows) == list(range(n))
     assert (part / "table.md").read_text() == ref
 
 
