@@ -83,12 +83,11 @@ class BackwardForwardParams:
     to the path's centerline (the lifted tip lies on a centerline, so 2 mm tells a wrong branch
     after a few mm); ``on_path_fork_radii``: a tip arriving on another branch, less than this
     many radii of the fork (along the tree) past where it leaves the path, is still in the
-    junction (0: off; see the L11 junction rule); ``stall_mm``: a backward command that
-    moved the tip less than this has hit
-    the insertion limit; ``forward_stall_loops`` forward commands in a row that each moved the
-    estimate less than ``forward_stall_mm`` make the tip count as off the path once (0: off;
-    see the L11 stall guard);
-    ``literal_replan``: fall through L10 to L11 as printed.
+    junction (0: off; see the L11 junction rule); ``stall_mm``: a backward command that moved
+    the tip less than this has hit the insertion limit; ``forward_stall_loops`` forward
+    commands in a row that each moved the estimate less than ``forward_stall_mm`` make the tip
+    count as off the path once (0: off; see the L11 stall guard); ``literal_replan``: fall
+    through L10 to L11 as printed.
     """
 
     w_th: int = 3
