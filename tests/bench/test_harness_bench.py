@@ -54,9 +54,9 @@ def _bench(out, *extra, env=ENV):
 
 
 def test_bench_resume_and_sigint(tmp_path):
-    # Enough trials that the run cannot finish between the first episode and the signal,
-    # even when this test's polling is starved on a loaded machine.
-    n = 10
+    # Enough trials (~0.1 s each) that the run cannot finish between the first episode and
+    # the signal, even when this test's polling is starved by a parallel test (10 could).
+    n = 40
     full = tmp_path / "full"
     subprocess.run(_bench(full, "--trials", str(n)), env=ENV, check=True, capture_output=True)
     ref = (full / "table.md").read_text()
