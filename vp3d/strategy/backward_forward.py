@@ -197,7 +197,7 @@ class BackwardForward:
         else:
             cmd = self._forward_phase(obs)
         self._last_was_l5 = cmd.rule.endswith("L5 backward")
-        self._last_was_forward = " forward" in cmd.rule and cmd.translate_mm > 0
+        self._last_was_forward = cmd.translate_mm > 0
         self._last_tip_mm = obs.tip_mm
         self._after_command(obs, cmd)
         return cmd
@@ -234,7 +234,7 @@ class BackwardForward:
             self._forward_stalls = self._forward_stalls + 1 if moved < p.forward_stall_mm else 0
             if self._forward_stalls >= p.forward_stall_loops:
                 on, stalled, self._forward_stalls = False, True, 0
-        elif not on or not self._last_was_forward:
+        else:
             self._forward_stalls = 0
         if on:
             self._w = 0                                                            # L12
