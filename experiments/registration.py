@@ -36,6 +36,7 @@ from vp3d.registration.synthetic import (
     make_case,
     reprojection_error_px,
 )
+from vp3d.tip_filter import TipFilter
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,8 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
     P, par = tree.points_mm, tree.parents
     frames: list[dict] = []
     times: dict[str, list[float]] = {k: [] for k in ("rigid_ms", "rigid_cpu_ms", "nonrigid_ms",
-                                                     "nonrigid_cpu_ms", "lift_cpu_ms")}
+                                                     "nonrigid_cpu_ms", "lift_cpu_ms",
+                                                     "filter_cpu_ms")}
     rng = np.random.default_rng(cfg.seed + 1)
     for task in sorted(ph.tasks):
         sim = Simulator(ph, task, seed=cfg.seed,
@@ -107,6 +109,7 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
         res = res_nr = None
         prev = tree.root
         sent_mm = 0.0
+        belief = TipFilter(tree)   # the pilot's default lifting
         k = 0
         try:
             for k in range(cfg.commands):
@@ -137,6 +140,9 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                 con = lift_tip(tip_px, tree, cam, res, previous_node=prev, max_travel_mm=travel,
                                retracting=sent_mm < 0, advancing=sent_mm > 0)
                 times["lift_cpu_ms"].append(1e3 * (time.process_time() - c0))
+                c0 = time.process_time()
+                fil = belief.update(tip_px, cam, res, sent_mm)
+                times["filter_cpu_ms"].append(1e3 * (time.process_time() - c0))
                 nai = lift_tip_naive(tip_px, tree, cam, res)
                 prev = con.node
                 near = bool(len(fi_px)) and float(
@@ -153,7 +159,9 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                 frames.append({
                     "task": task, "k": k, "near_false_intersection": near,
                     "truth_branch": sim.branch_id, "constrained_branch": con.branch_id,
-                    "naive_branch": nai.branch_id, "registered": res.converged,
+                    "naive_branch": nai.branch_id, "filter_branch": fil.branch_id,
+                    "registered": res.converged,
+                    "filter_err_r": float(np.linalg.norm(fil.tip_mm - sim.tip_mm)) / radius,
                     "constrained_err_r": float(np.linalg.norm(con.tip_mm - sim.tip_mm)) / radius,
                     "constrained_centerline_err_r":
                         float(np.linalg.norm(con.point_mm - sim.tip_mm)) / radius,
@@ -240,7 +248,8 @@ def main() -> None:
         add("warm rigid, cpu p95 (ms)", f"{np.percentile(times['rigid_cpu_ms'], 95):.1f}")
     add("warm rigid + non-rigid in the simulator sequences, cpu / wall (median ms)",
         f"{med(times['nonrigid_cpu_ms'])} / {med(times['nonrigid_ms'])}")
-    add("lifting time, cpu (median ms)", med(times["lift_cpu_ms"]))
+    add("lifting time, cpu (median ms): frame by frame / filter",
+        f"{med(times['lift_cpu_ms'])} / {med(times['filter_cpu_ms'])}")
     add("lifting frames (5 tasks)", len(frames))
     if frames:
         add("registered 3D error, rigid / non-rigid chain (median mm over nodes in view)",
@@ -249,14 +258,18 @@ def main() -> None:
         tb = np.array([f["truth_branch"] for f in frames])
         cb = np.array([f["constrained_branch"] for f in frames])
         nb = np.array([f["naive_branch"] for f in frames])
+        fb = np.array([f["filter_branch"] for f in frames])
         near = np.array([f["near_false_intersection"] for f in frames])
-        add("correct branch, constrained / naive (all frames)",
-            f"{_rate(cb == tb)} / {_rate(nb == tb)}")
-        add("correct branch near false intersections (tip within 15 px), constrained / naive",
-            f"{_rate((cb == tb)[near])} / {_rate((nb == tb)[near])}")
+        add("correct branch, filter / constrained frame by frame / naive (all frames)",
+            f"{_rate(fb == tb)} / {_rate(cb == tb)} / {_rate(nb == tb)}")
+        add("correct branch near false intersections (tip within 15 px), filter / "
+            "constrained / naive",
+            f"{_rate((fb == tb)[near])} / {_rate((cb == tb)[near])} / {_rate((nb == tb)[near])}")
         wrong = nb != tb
-        add("correct branch on the frames where the naive lifting is wrong, constrained",
-            _rate((cb == tb)[wrong]))
+        add("correct branch on the frames where the naive lifting is wrong, filter / "
+            "constrained", f"{_rate((fb == tb)[wrong])} / {_rate((cb == tb)[wrong])}")
+        fe = col(frames, "filter_err_r")
+        add("3D tip error <= local radius, filter (tip on the viewing ray)", _rate(fe <= 1.0))
         ce, ne = col(frames, "constrained_err_r"), col(frames, "naive_err_r")
         add("3D tip error <= local radius, constrained / naive (tip on the viewing ray)",
             f"{_rate(ce <= 1.0)} / {_rate(ne <= 1.0)}")

@@ -11,6 +11,7 @@ from vp3d.interfaces import Frame
 from vp3d.methods import Briefing
 from vp3d.pilot import Pilot, PilotParams
 from vp3d.strategy import BackwardForward
+from vp3d.tip_filter import FilterParams
 from vp3d.tip_search import predict_tip_px
 
 
@@ -35,9 +36,11 @@ def _briefing(phantom, task, camera):
                     target_name=phantom.task(task).target, r_th_mm=5.0, max_loops=50)
 
 
-def test_pilot_reaches_task_1_in_the_kinematic_world(phantom):
+@pytest.mark.parametrize("tip_filter", [FilterParams(), None], ids=["filter", "frame-by-frame"])
+def test_pilot_reaches_task_1_in_the_kinematic_world(phantom, tip_filter):
     world = make_world(phantom, 1, 0, "kinematic")
-    pilot = Pilot(pilot_strategy("vp3d"), seed=0, segmenter=TruthMask(world))
+    pilot = Pilot(pilot_strategy("vp3d"), seed=0, segmenter=TruthMask(world),
+                  params=PilotParams(tip_filter=tip_filter))
     rec = run_episode(phantom, 1, phantom.task(1).target, pilot, 0,
                       HarnessConfig(world="kinematic", max_loops=80), world=world)
     assert rec.success and rec.stop_reason == "reached"

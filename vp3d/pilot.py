@@ -3,7 +3,9 @@
 Per loop: 2D vessel segmentation (Otsu) -> 2D centerline; guidewire segmentation (SA-UNet,
 in a region of interest around the last tip) -> skeleton -> tracked endpoint; RKHS 3D-2D
 registration of the pre-operative tree to the 2D centerline, warm-started from the last loop;
-topology-constrained lifting of the 2D tip onto the tree; the strategy (Algorithm 1 or
+lifting of the 2D tip onto the tree, as a Bayes filter over its nodes whose motion model is the
+robot's own translation (:class:`~vp3d.tip_filter.TipFilter`; topology-constrained: the tip
+moves along the lumen); the strategy (Algorithm 1 or
 vp3d-plus) plans on the tree and answers one command.
 
 Safe reactions: tip not found -> after ``lost_hold`` loops of holding, undo the last
@@ -23,13 +25,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from vp3d.interfaces import Frame
-from vp3d.lifting import lift_tip
+from vp3d.lifting import LiftingParams, lift_tip
 from vp3d.methods import Action, Briefing
 from vp3d.perception.tracking import TipTracker, TrackerParams
 from vp3d.perception.vessels2d import VesselParams, segment_vessels
 from vp3d.registration import register
 from vp3d.registration.params import RegistrationParams
 from vp3d.strategy import Observation, Strategy
+from vp3d.tip_filter import FilterParams, TipFilter
 from vp3d.tip_search import SearchParams, TipSearch, predict_tip_px
 
 __all__ = ["PilotParams", "Pilot"]
@@ -48,7 +51,10 @@ class PilotParams:
     tip has left the field of view: treated as lost); ``search``: where the tip is looked for
     (:class:`~vp3d.tip_search.SearchParams`);
     ``registration``: the registration's parameters (the paper's, with a divergence threshold
-    measured on rendered frames)."""
+    measured on rendered frames); ``tip_filter``: the lifting filter's parameters, None to lift
+    frame by frame instead (:func:`~vp3d.lifting.lift_tip` from the last node, with
+    ``max_travel_mm`` and the sign of the last command); ``lifting``: the frame-by-frame
+    lifting's parameters (the filter uses them for a first frame)."""
 
     nonrigid: bool = False
     max_travel_mm: float = 25.0
@@ -64,6 +70,8 @@ class PilotParams:
     # ones vanish: at the true pose only 47-72 % of the projected nodes of the five task views
     # lie within 3 px of it (measured on rendered frames), so the divergence test asks for 40 %.
     registration: RegistrationParams = RegistrationParams(min_inlier_ratio=0.4)
+    lifting: LiftingParams = LiftingParams()
+    tip_filter: FilterParams | None = FilterParams()
 
     def __post_init__(self) -> None:
         if not (self.max_travel_mm > 0 and self.lost_retreat_mm >= 0 and self.lost_hold >= 0
@@ -131,6 +139,9 @@ class Pilot:
         self._predicted_px: list[np.ndarray] = []   # where the last command should take the tip
         self._last_translate_mm = 0.0
         self._sent_mm = 0.0      # the last command's translation (0 before the first)
+        self._moved_mm = 0.0     # translation sent since the last lifted tip
+        self._filter = (None if self.params.tip_filter is None else
+                        TipFilter(tree, self.params.tip_filter, self.params.lifting))
         self._search_mm, self._search_turns, self._search_dir = 0.0, 0, -1.0
         self.loop_log = []
 
@@ -149,6 +160,7 @@ class Pilot:
         timer.lap("lifting")
         command = self._decide(obs)
         self._sent_mm = float(command.translate_mm)
+        self._moved_mm += self._sent_mm
         self._predicted_px = self._predict(command.translate_mm, frame)
         timer.lap("strategy")
         self._loop += 1
@@ -214,10 +226,16 @@ class Pilot:
                 tip_px = None   # a wire end on the image border is where the wire leaves it
         if tip_px is None:
             return Observation.lost(tip_found=False, registration_ok=registration_ok), None
-        lifted = lift_tip(tip_px, self.briefing.tree, frame.camera, self._registration,
-                          previous_node=self._node, max_travel_mm=self.params.max_travel_mm
-                          if self._node is not None else None,
-                          retracting=self._sent_mm < 0, advancing=self._sent_mm > 0)
+        if self._filter is not None:
+            lifted = self._filter.update(tip_px, frame.camera, self._registration,
+                                         self._moved_mm)
+        else:
+            lifted = lift_tip(tip_px, self.briefing.tree, frame.camera, self._registration,
+                              previous_node=self._node, max_travel_mm=self.params.max_travel_mm
+                              if self._node is not None else None,
+                              retracting=self._sent_mm < 0, advancing=self._sent_mm > 0,
+                              params=self.params.lifting)
+        self._moved_mm = 0.0
         self._node = lifted.node
         tip = np.asarray(lifted.tip_mm, float)   # on the viewing ray, within the lumen
         history = np.array(self._history[-self.params.history:]) if self._history else None

@@ -1,0 +1,123 @@
+"""The Bayes filter over the tree: motion model, appearance, and the overlap it resolves."""
+
+import numpy as np
+import pytest
+
+from vp3d.errors import InputError
+from vp3d.geometry import Camera
+from vp3d.lifting import _from_root_mm, lift_tip
+from vp3d.tip_filter import FilterParams, TipFilter
+from vp3d.tree import VesselTree
+
+
+def _line(a, b, spacing=1.0):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = int(np.ceil(np.linalg.norm(b - a) / spacing))
+    return np.array([a + (b - a) * k / n for k in range(1, n + 1)])
+
+
+@pytest.fixture(scope="module")
+def end_on():
+    """A trunk up to a fork at (0, 0, 50): branch A goes on up in the image plane (wide),
+    branch B runs along the viewing direction (y), so in the AP view all of B projects
+    onto the fork's pixel, inside A's first millimetres."""
+    trunk = np.array([[0.0, 0.0, z] for z in range(0, 51)])
+    a = _line((0, 0, 50), (0, 0, 100))
+    b = _line((0, 0, 50), (0, 40, 50))
+    pts = np.concatenate([trunk, a, b])
+    par = np.concatenate([[-1], np.arange(50), [50], 51 + np.arange(len(a) - 1),
+                          [50], 51 + len(a) + np.arange(len(b) - 1)])
+    radii = np.concatenate([np.full(51, 5.0), np.full(len(a), 5.0), np.full(len(b), 2.0)])
+    tree = VesselTree.from_arrays(pts, par, radii)
+    cam = Camera.from_carm(1100.0, 800.0, 0.4, 512, 0.0, 0.0, isocenter_mm=(0.0, 0.0, 50.0))
+    return tree, cam, np.arange(51, 51 + len(a)), np.arange(51 + len(a), len(pts))
+
+
+def test_transition_rows_are_distributions_and_move_with_the_command(end_on):
+    tree, _, a_nodes, b_nodes = end_on
+    f = TipFilter(tree)
+    depth = _from_root_mm(tree)
+    start = np.zeros(len(tree))
+    start[30] = 1.0                                          # on the trunk, 20 mm below the fork
+    for c in (10.0, -10.0, 0.0):
+        T = f.transition(c)
+        assert np.allclose(np.asarray(T.sum(axis=1)).ravel(), 1.0)
+        moved = float((start @ T) @ depth - depth[30])
+        assert moved == pytest.approx(f.params.gain * c, abs=1.5)
+        spread = np.random.default_rng(0).random(len(tree)) ** 8
+        assert np.allclose(f.predict(spread, c), spread @ T)
+
+
+def test_retraction_retraces_and_advance_does_not_go_far_back(end_on):
+    tree, _, a_nodes, b_nodes = end_on
+    f = TipFilter(tree)
+    in_b = np.zeros(len(tree))
+    in_b[b_nodes[5]] = 1.0                                   # 6 mm into B
+    back = in_b @ f.transition(-10.0)
+    assert back[a_nodes[f.params.retract_slack_mm.__ceil__() + 1:]].sum() == 0.0
+    in_a = np.zeros(len(tree))
+    in_a[a_nodes[20]] = 1.0                                  # 21 mm up A
+    ahead = in_a @ f.transition(10.0)
+    depth = _from_root_mm(tree)
+    assert depth[ahead > 0].min() >= depth[a_nodes[20]] - f.params.back_slack_mm - 1e-9
+
+
+def test_pushing_with_a_still_tip_means_the_end_on_branch(end_on):
+    """The wire is pushed 3 x 10 mm while the 2D tip stays on the fork's pixel: only the branch
+    seen end-on can hold it (A's nodes that far up project well above it). The frame-by-frame
+    lifting stays below B (on the fork or A); the filter, which knows the wire moved, finds B,
+    and then comes back along B when the wire is pulled."""
+    tree, cam, a_nodes, b_nodes = end_on
+    fork_px = cam.project(tree.points_mm[50][None])[0]
+    tip = fork_px + np.array([1.0, 0.0])
+    f = TipFilter(tree)
+    first = f.update(tip + np.array([0.0, 12.0]), cam, None)        # on the trunk, below
+    assert tree.branch_ids[first.node] == tree.branch_ids[10]
+    lifted = [f.update(tip, cam, None, 10.0) for _ in range(3)]
+    assert lifted[-1].branch_id == tree.branch_ids[b_nodes[0]]
+    assert lifted[-1].node in set(b_nodes[8:].tolist())
+    frame = lift_tip(tip, tree, cam, None, previous_node=int(a_nodes[2]), advancing=True)
+    assert frame.branch_id != tree.branch_ids[b_nodes[0]]            # what the filter avoids
+    back = f.update(tip + np.array([0.0, 12.0]), cam, None, -35.0)
+    assert tree.branch_ids[back.node] == tree.branch_ids[10]
+
+
+def test_a_tip_where_the_belief_did_not_expect_it_is_relocated(end_on):
+    tree, cam, a_nodes, _ = end_on
+    f = TipFilter(tree)
+    trunk_px = cam.project(tree.points_mm[20][None])[0]
+    f.update(trunk_px, cam, None)
+    far = cam.project(tree.points_mm[a_nodes[45]][None])[0]          # 55 mm away along the tree
+    out = f.update(far, cam, None, 0.0)
+    assert out.relocated and abs(int(out.node) - int(a_nodes[45])) <= 2
+    assert np.isclose(f.belief.sum(), 1.0)
+
+
+def test_along_the_vessel_the_image_wins_over_the_motion_model(end_on):
+    """A push of 10 mm that moved the tip only 3 mm (caught on the wall): the estimate is where
+    the tip projects, not where the command would have taken it, though the tube covers both."""
+    tree, cam, a_nodes, _ = end_on
+    f = TipFilter(tree)
+    f.update(cam.project(tree.points_mm[a_nodes[10]][None])[0], cam, None)
+    out = f.update(cam.project(tree.points_mm[a_nodes[13]][None])[0], cam, None, 10.0)
+    assert abs(int(out.node) - int(a_nodes[13])) <= 1
+    assert np.linalg.norm(out.tip_mm - tree.points_mm[a_nodes[13]]) < 1.5
+
+
+def test_the_filter_is_deterministic_and_rejects_bad_input(end_on):
+    tree, cam, _, _ = end_on
+    px = cam.project(tree.points_mm[[20, 30, 40]])
+    runs = []
+    for _ in range(2):
+        f = TipFilter(tree)
+        runs.append([f.update(p, cam, None, 8.0).node for p in px])
+        assert len(f.belief) == len(tree)
+    assert runs[0] == runs[1]
+    with pytest.raises(InputError, match="tip_px"):
+        f.update([np.nan, 1.0], cam, None)
+    with pytest.raises(InputError, match="translate_mm"):
+        f.update(px[0], cam, None, float("inf"))
+    with pytest.raises(InputError, match="sigma_px"):
+        FilterParams(sigma_px=0.0)
+    with pytest.raises(InputError, match="relocate"):
+        FilterParams(relocate=1.0)

@@ -1,0 +1,254 @@
+"""Lifting as a Bayes filter over the vessel tree: where is the tip, given every frame so far?
+
+:func:`vp3d.lifting.lift_tip` decides one frame at a time from the previous node. Where two
+vessels overlap in the image for several frames (the left subclavian seen along the top of the
+descending aorta, the ascending aorta behind the arch), one wrong decision is then kept: the
+next frame's window is centred on it. :class:`TipFilter` keeps a belief over all tree nodes
+instead and updates it each loop with two things the pilot knows:
+
+* **motion** (predict): the robot's translation since the last estimate moves the tip along the
+  tree. For a node pair (i, j) within ``window_mm`` of tree length, the signed displacement
+  ``s = depth(j) - depth(i)`` (distance from the entry along the tree) is scored with a normal
+  density around ``gain * translate_mm``; an advance cannot go back toward the entry by more
+  than ``back_slack_mm`` (a buckling wire, a J tip that flips), a retraction cannot go into
+  another branch by more than ``retract_slack_mm`` (it retraces the way it came);
+* **appearance** (update): the tracked 2D tip lies inside the projected tube of the node that
+  holds it, uniformly across the tube's width, so the likelihood is ``1 / r_px`` inside (a
+  narrow vessel explains a tip better than a wide one that also covers it: Bayes, not a
+  tie-break) with a Gaussian fall-off of ``sigma_px`` outside (tracking and registration error).
+
+A small uniform share ``relocate`` of the predicted belief lets it recover when the tip shows up
+where the belief did not expect it. The estimate is the branch of the node of largest belief; the
+3D point is the nearest projected point of that branch around the node, computed as
+:func:`lift_tip` does (and moved to the viewing ray). The filter is deterministic; the tree's neighbourhood tables are cached per tree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from vp3d.errors import InputError
+from vp3d.geometry import Camera
+from vp3d.lifting import (
+    Lifted,
+    LiftingParams,
+    _from_root_mm,
+    _graph,
+    _lift,
+    _path_lengths,
+    _registered,
+    _Registration,
+    lift_tip,
+)
+from vp3d.tree import VesselTree
+
+__all__ = ["FilterParams", "TipFilter"]
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """``window_mm``: the longest move along the tree in one loop (one command moves the tip
+    up to ~12 mm; two when a frame was missed); ``gain``: the expected tip motion per mm of
+    commanded translation (friction and buckling lose some); ``motion_sigma``: the spread of
+    the tip motion as a fraction of the command, at least ``motion_sigma_min_mm``;
+    ``back_slack_mm`` / ``retract_slack_mm``: see the module docstring; ``sigma_px``: the 2D
+    error outside the projected tube; ``relocate``: the uniform share of the predicted belief;
+    ``point_mm``: the reported point is the nearest projected point (as :func:`lift_tip`
+    takes it) on the edges of the node of largest belief's branch within this distance along
+    the tree of it."""
+
+    window_mm: float = 30.0
+    gain: float = 1.0
+    motion_sigma: float = 0.3
+    motion_sigma_min_mm: float = 2.0
+    back_slack_mm: float = 8.0
+    retract_slack_mm: float = 2.0
+    sigma_px: float = 3.0
+    relocate: float = 1e-3
+    point_mm: float = 3.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not math.isfinite(value) or value < 0:
+                raise InputError(f"must be a finite number >= 0, got {value}", field=f.name)
+        if self.window_mm <= 0 or self.motion_sigma_min_mm <= 0 or self.sigma_px <= 0:
+            raise InputError("window_mm, motion_sigma_min_mm and sigma_px must be > 0",
+                             field="FilterParams")
+        if self.relocate >= 1:
+            raise InputError(f"must be < 1, got {self.relocate}", field="relocate")
+
+
+@dataclass(frozen=True)
+class _Pairs:
+    """Node pairs (i, j) within the window: signed displacement and how far each goes back
+    toward the entry (up to the common ancestor) and then forward (down from it)."""
+
+    rows: NDArray[np.int64]
+    cols: NDArray[np.int64]
+    indptr: NDArray[np.int64]
+    signed_mm: NDArray[np.float64]
+    up_mm: NDArray[np.float64]
+    down_mm: NDArray[np.float64]
+
+
+_LIFTING = LiftingParams()
+_PAIRS: weakref.WeakKeyDictionary[VesselTree, dict[float, _Pairs]] = \
+    weakref.WeakKeyDictionary()
+
+
+def _pairs(tree: VesselTree, window_mm: float) -> _Pairs:
+    cache = _PAIRS.setdefault(tree, {})
+    if window_mm not in cache:
+        dist = sparse.coo_matrix(csgraph.dijkstra(_graph(tree), directed=False,
+                                                  limit=window_mm) + 0.0)
+        # dijkstra marks unreachable pairs inf and the diagonal 0; keep the finite ones
+        # (the diagonal included: coo drops explicit zeros only when told to).
+        d = np.asarray(dist.data)
+        keep = np.isfinite(d)
+        rows, cols, d = dist.row[keep].astype(np.int64), dist.col[keep].astype(np.int64), d[keep]
+        diag = np.arange(len(tree))
+        rows, cols = np.concatenate([rows, diag]), np.concatenate([cols, diag])
+        d = np.concatenate([d, np.zeros(len(tree))])
+        order = np.lexsort((cols, rows))     # row-major, as a CSR matrix stores them
+        rows, cols, d = rows[order], cols[order], d[order]
+        depth = _from_root_mm(tree)
+        signed = depth[cols] - depth[rows]
+        up = 0.5 * (d - signed)
+        indptr = np.searchsorted(rows, np.arange(len(tree) + 1))
+        cache[window_mm] = _Pairs(rows, cols, indptr, signed, up, d - up)
+    return cache[window_mm]
+
+
+class TipFilter:
+    """The belief over the nodes of ``tree`` where the guidewire tip is.
+
+    ``update(tip_px, camera, registration, translate_mm)`` once per frame with a tracked tip:
+    ``translate_mm`` is the robot's translation since the previous update (0 on the first);
+    the answer is a :class:`~vp3d.lifting.Lifted` for the node of largest belief.
+    ``reset()`` forgets everything (the next update is a first frame, lifted as
+    :func:`lift_tip` lifts one).
+    """
+
+    def __init__(self, tree: VesselTree, params: FilterParams = FilterParams(),
+                 lifting: LiftingParams = _LIFTING):
+        self.tree, self.params, self.lifting = tree, params, lifting
+        self._pairs = _pairs(tree, params.window_mm)
+        # Each node's neighbour for the vessel's direction: its parent (the root: a child).
+        par = np.asarray(tree.parents)
+        kids = np.flatnonzero(par == int(tree.root))
+        self._neighbour = np.where(par >= 0, par, int(kids[0]) if len(kids) else 0)
+        self.belief: NDArray[np.float64] | None = None
+
+    def reset(self) -> None:
+        self.belief = None
+
+    def _weights(self, translate_mm: float, pick: NDArray[np.bool_] | slice = slice(None)
+                 ) -> NDArray[np.float64]:
+        """Unnormalized motion weights of the pairs ``pick`` for ``translate_mm``."""
+        p, q = self.params, self._pairs
+        c = float(translate_mm)
+        sigma = max(p.motion_sigma * abs(c), p.motion_sigma_min_mm)
+        w = np.exp(-0.5 * ((q.signed_mm[pick] - p.gain * c) / sigma) ** 2)
+        if c > 0:
+            w[q.up_mm[pick] > p.back_slack_mm] = 0.0
+        elif c < 0:
+            w[q.down_mm[pick] > p.retract_slack_mm] = 0.0
+        return w
+
+    def transition(self, translate_mm: float) -> sparse.csr_matrix:
+        """The row-stochastic motion model for a translation of ``translate_mm``: row i is
+        where a tip at node i goes (every row holds its diagonal, so none is empty)."""
+        q, n = self._pairs, len(self.tree)
+        w = self._weights(translate_mm)
+        total = np.add.reduceat(w, q.indptr[:-1])
+        w /= np.maximum(total, 1e-300)[q.rows]
+        return sparse.csr_matrix((w, q.cols, q.indptr), shape=(n, n))
+
+    def predict(self, belief: NDArray[np.float64], translate_mm: float) -> NDArray[np.float64]:
+        """``belief @ transition(translate_mm)``, computed from the rows that hold mass only
+        (the belief is concentrated: a few branches' worth of nodes)."""
+        q, n = self._pairs, len(self.tree)
+        active = belief > 1e-12 * float(belief.max())
+        pick = active[q.rows]
+        rows, cols = q.rows[pick], q.cols[pick]
+        w = self._weights(translate_mm, pick)
+        total = np.bincount(rows, weights=w, minlength=n)
+        w *= belief[rows] / np.maximum(total[rows], 1e-300)
+        return np.bincount(cols, weights=w, minlength=n)
+
+    def likelihood(self, tip_px: NDArray[np.float64], camera: Camera,
+                   registration: _Registration | None) -> NDArray[np.float64]:
+        """p(tip_px | tip at node j) up to a constant, for every node (0 behind the source).
+
+        The tip lies within the lumen, across the vessel from its nearest centerline node:
+        across the projected vessel anywhere in the tube (uniform over its width: ``1 / r_px``,
+        with a ``sigma_px`` fall-off outside); along the projected vessel it projects where
+        its node does, up to what an across offset shows along the axis when the vessel is
+        inclined to the image plane (``r_px * sin(inclination)``), the tracking error
+        (``sigma_px``) and half the projected node spacing (a normal density of that spread).
+        A vessel seen end-on is thus isotropic and one in the image plane is sharp along."""
+        reg = _registered(self.tree, registration)
+        uv = camera.project(reg)
+        depth = camera.depth_mm(reg)
+        ok = np.isfinite(uv).all(1) & (depth > 0)
+        scale = np.where(ok, camera.K[0, 0] / np.where(ok, depth, 1.0), 0.0)   # px per mm
+        r_px = np.where(ok, np.maximum(scale * self.tree.radii_mm, 0.5), np.inf)
+        rel = np.where(ok[:, None], tip_px - uv, 0.0)
+        nb = self._neighbour
+        tangent = np.where((ok & ok[nb])[:, None], uv - uv[nb], 0.0)
+        step_px = np.linalg.norm(tangent, axis=1)
+        step_mm = np.linalg.norm(reg - reg[nb], axis=1)
+        cos = np.clip(step_px / np.maximum(scale * step_mm, 1e-9), 0.0, 1.0)
+        along = (rel * tangent).sum(1) / np.maximum(step_px, 1e-9)
+        across = np.sqrt(np.maximum((rel * rel).sum(1) - along * along, 0.0))
+        sigma = self.params.sigma_px
+        spread = np.sqrt(sigma * sigma + (r_px * np.sqrt(1.0 - cos * cos)) ** 2
+                         + 0.25 * step_px * step_px)
+        out = np.maximum(across - r_px, 0.0) / sigma
+        lik = np.exp(-0.5 * (out * out + (along / spread) ** 2)) / r_px
+        return np.where(ok, lik, 0.0)
+
+    def update(self, tip_px: ArrayLike, camera: Camera, registration: _Registration | None,
+               translate_mm: float = 0.0) -> Lifted:
+        tip = np.asarray(tip_px, np.float64).reshape(-1)
+        if tip.shape != (2,) or not np.isfinite(tip).all():
+            raise InputError(f"must be a finite (u, v) pixel, got {tip_px!r}", field="tip_px")
+        if not math.isfinite(translate_mm):
+            raise InputError(f"must be finite, got {translate_mm}", field="translate_mm")
+        n = len(self.tree)
+        if self.belief is None:
+            first = lift_tip(tip, self.tree, camera, registration, params=self.lifting)
+            prior = np.zeros(n)
+            prior[first.node] = 1.0
+            prior = self.predict(prior, 0.0)
+            relocated = False
+        else:
+            predicted = self.predict(self.belief, translate_mm)
+            prior = (1 - self.params.relocate) * predicted + self.params.relocate / n
+        posterior = prior * self.likelihood(tip, camera, registration)
+        total = float(posterior.sum())
+        if not total > 0:   # the tip explains no node at all (far outside every tube)
+            posterior = self.likelihood(tip, camera, registration) + 1e-300
+            total = float(posterior.sum())
+        posterior /= total
+        node = int(np.argmax(posterior))
+        if self.belief is not None:
+            relocated = bool((1 - self.params.relocate) * predicted[node]
+                             < self.params.relocate / n)
+        self.belief = posterior
+        near = _path_lengths(self.tree, node, self.params.point_mm)
+        branch = self.tree.branch_ids
+        near[branch != branch[node]] = np.inf
+        lifted = _lift(tip, self.tree, camera, registration, near, None, 0.0)
+        return dataclasses.replace(lifted, branch_id=int(branch[lifted.node]),
+                                   n_candidates=int((posterior > 1e-6).sum()),
+                                   relocated=relocated)
