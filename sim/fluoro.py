@@ -365,11 +365,19 @@ class FluoroRenderer:
         self.tree, self.camera, self.params = tree, camera, params
         self.path_length_mm, self.mean_depth_mm = path_length_image(
             camera.to_cam(tree.points_mm), tree.parents, tree.radii_mm, camera.K, camera.size_px)
-        self.background = background_density(tree, camera, seed, params.background_strength)
         self.vessel_mask = self.path_length_mm > 0
-        for arr in (self.path_length_mm, self.background, self.vessel_mask):
+        for arr in (self.path_length_mm, self.vessel_mask):
             arr.setflags(write=False)
-        self._static = np.exp(-(params.contrast_mu_per_mm * self.path_length_mm
+        self.reseed(seed)
+
+    def reseed(self, seed: int) -> None:
+        """The background of ``seed`` (what construction with ``seed`` would have drawn; the
+        anatomy's path length is kept)."""
+        self.seed = int(seed)
+        self.background = background_density(self.tree, self.camera, self.seed,
+                                             self.params.background_strength)
+        self.background.setflags(write=False)
+        self._static = np.exp(-(self.params.contrast_mu_per_mm * self.path_length_mm
                                 + self.background)).astype(np.float32)
 
     def _homography(self, T: np.ndarray) -> np.ndarray:

@@ -210,6 +210,8 @@ class KinematicWorld:
         if self._renderer is None:
             self._renderer = FluoroRenderer(self.phantom.tree, self.camera, self.fluoro_params,
                                             seed=self.seed)
+        elif self._renderer.seed != self.seed:    # reset to another seed: its background
+            self._renderer.reseed(self.seed)
         return self._renderer.render(self.wire_mm, self._rng_imaging)
 
     def frame(self) -> Frame:

@@ -315,6 +315,8 @@ class Simulator:
         if self._renderer is None:
             self._renderer = FluoroRenderer(self.phantom.tree, self.camera, self.fluoro_params,
                                             seed=self.seed)
+        elif self._renderer.seed != self.seed:    # reset to another seed: its background
+            self._renderer.reseed(self.seed)
         T, scale = self.motion_transform()
         wire = self.wire_mm @ T[:3, :3].T + T[:3, 3]
         if self.motion.enabled:

@@ -147,3 +147,27 @@ def test_force_metrics_are_bounded(phantom):
         # * 0.01 N), so the force vector is at most sqrt(3) times the cap
         assert r.push_force_n <= s.physics_params.base_max_force * 0.01 * math.sqrt(3) * 1.001
     assert any(r.max_force_n > 0 for r in results)
+
+
+@pytest.mark.parametrize("world_kind", ["sim", "kinematic"])
+def test_a_world_reset_to_a_seed_renders_as_one_built_with_it(phantom, world_kind):
+    """The benchmark reuses one world per worker and task and resets it for every episode, so
+    a reset world must render exactly what a fresh one does (the background is per seed): an
+    episode's record must not depend on which episode its worker ran first."""
+    from vp3d.sim.kinematic import KinematicWorld
+
+    make = (lambda seed: Simulator(phantom, 1, seed=seed)) if world_kind == "sim" else \
+        (lambda seed: KinematicWorld(phantom, task=1, seed=seed))
+    fresh, reused = make(7), make(0)
+    try:
+        reused.render()                    # the first episode's frames
+        reused.command(5.0, 0.0)
+        reused.reset(7)
+        for world in (fresh, reused):
+            world.command(8.0, 20.0)
+        a, b = fresh.render(), reused.render()
+        np.testing.assert_array_equal(a.image, b.image)
+        np.testing.assert_array_equal(fresh.tip_mm, reused.tip_mm)
+    finally:
+        fresh.close()
+        reused.close()
