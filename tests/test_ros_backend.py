@@ -186,8 +186,10 @@ def test_config_file_problems(tmp_path):
 class FakeRobot:
     """A Transport that answers like a robot and a C-arm would (or stays silent)."""
 
-    def __init__(self, ack=AckStatus.DONE, camera=CAMERA, image_shape=(48, 64), silent=False):
+    def __init__(self, ack=AckStatus.DONE, camera=CAMERA, image_shape=(48, 64), silent=False,
+                 insertion_mm=0.0):
         self.ack, self.camera, self.image_shape, self.silent = ack, camera, image_shape, silent
+        self.insertion_mm = insertion_mm
         self.subs, self.sent, self.closed, self.disconnect = {}, [], 0, []
         self.advertised = {}
         self.t_s = 0.0
@@ -209,7 +211,9 @@ class FakeRobot:
             c = decode_command(msg)
             self.t_s += 1.0
             self.subs["/vp3d/command_ack"](encode_ack(Ack(c.seq - 1, AckStatus.DONE, 0)))  # stale
-            self.subs["/vp3d/command_ack"](encode_ack(Ack(c.seq, self.ack, 0.0)))
+            if self.ack == AckStatus.DONE:
+                self.insertion_mm += c.translate_mm
+            self.subs["/vp3d/command_ack"](encode_ack(Ack(c.seq, self.ack, self.insertion_mm)))
         elif topic == "/vp3d/frame_request":
             self.subs["/vp3d/image"](encode_image(np.full(self.image_shape, 0.5), stamp=self.t_s))
 
@@ -254,8 +258,7 @@ def test_commands_carry_increasing_sequence_numbers_and_speed_caps():
 
 @pytest.mark.parametrize("translate_mm,rotate_deg,match", [
     (20.5, 0.0, "per-command limit"), (0.0, -181.0, "per-command limit"),
-    (float("nan"), 0.0, "finite"), (0.0, float("inf"), "finite"), ("5", 0.0, "finite"),
-    (-1.0, 0.0, r"outside \[0, 1000\]")])
+    (float("nan"), 0.0, "finite"), (0.0, float("inf"), "finite"), ("5", 0.0, "finite")])
 def test_limits_reject_before_sending(translate_mm, rotate_deg, match):
     fake = FakeRobot()
     with RosBackend("ws://robot:9090", transport=fake) as backend:
@@ -263,6 +266,21 @@ def test_limits_reject_before_sending(translate_mm, rotate_deg, match):
             backend.command(translate_mm, rotate_deg)
         assert "/vp3d/command" not in fake.topics()
         backend.command(1.0, 0.0)                 # still usable
+
+
+def test_travel_limit_follows_the_robots_own_insertion():
+    """The wire is already 300 mm in when the pilot connects (the operator's setup): a first
+    pull-back is allowed (the insertion is unknown until an acknowledgement reports it), and
+    from then on the limits apply to the insertion the robot reports."""
+    fake = FakeRobot(insertion_mm=300.0)
+    with RosBackend("ws://r:1", RosConfig(max_travel_mm=320.0), transport=fake) as backend:
+        assert backend.robot_insertion_mm is None
+        backend.command(-10.0, 0.0)
+        assert backend.robot_insertion_mm == 290.0 and backend.insertion_mm == -10.0
+        backend.command(15.0, 0.0)
+        with pytest.raises(ValueError, match=r"insertion to 320.5 mm, outside \[0, 320\]"):
+            backend.command(15.5, 0.0)
+    assert fake.topics().count("/vp3d/command") == 2
 
 
 def test_travel_limit_counts_completed_commands():

@@ -170,8 +170,10 @@ class RosBackend:
       topics, and waits up to ``connect_timeout_s`` for the calibration; BackendError if any
       of it fails (nothing is left open).
     * :meth:`command` raises ValueError, sending nothing, for NaN/inf, a command over
-      ``max_translate_mm`` / ``max_rotate_deg``, or one that would take the commanded insertion
-      outside ``[0, max_travel_mm]``. Otherwise it publishes the command with the next sequence
+      ``max_translate_mm`` / ``max_rotate_deg``, or one that would take the insertion outside
+      ``[0, max_travel_mm]``: the robot's own insertion as its last acknowledgement reported
+      it (before the first one, the per-command limit only: the wire may already be in, from
+      the operator's setup, and a first pull-back is legitimate). Otherwise it publishes the command with the next sequence
       number and returns when the robot acknowledges that number as done. A REJECTED
       acknowledgement raises ValueError (nothing moved); FAULT or STOPPED raise BackendError.
       No acknowledgement within ``watchdog_s``, or a dropped connection, sends the e-stop and
@@ -192,6 +194,7 @@ class RosBackend:
         self._ack: Ack | None = None
         self._seq = 0
         self._insertion_mm = 0.0
+        self._robot_insertion_mm: float | None = None
         self._fault: str | None = None
         self._lost = False
         self._closed = False
@@ -285,6 +288,8 @@ class RosBackend:
             self._fault = why
             self._send_estop()
             raise BackendError(f"{why}; e-stop sent")
+        if ack.status in (AckStatus.DONE, AckStatus.REJECTED):
+            self._robot_insertion_mm = float(ack.insertion_mm)
         if ack.status == AckStatus.REJECTED:
             raise ValueError(f"the robot rejected command {seq} ({mm} mm, {deg} deg); "
                              "nothing moved")
@@ -302,10 +307,11 @@ class RosBackend:
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
             if abs(value) > limit:
                 raise ValueError(f"{name}={value} exceeds the per-command limit {limit}")
-        after = self._insertion_mm + float(translate_mm)
-        if not 0.0 <= after <= c.max_travel_mm:
-            raise ValueError(f"translate_mm={translate_mm} would take the insertion to "
-                             f"{after:.1f} mm, outside [0, {c.max_travel_mm:g}] mm")
+        if self._robot_insertion_mm is not None:
+            after = self._robot_insertion_mm + float(translate_mm)
+            if not 0.0 <= after <= c.max_travel_mm:
+                raise ValueError(f"translate_mm={translate_mm} would take the insertion to "
+                                 f"{after:.1f} mm, outside [0, {c.max_travel_mm:g}] mm")
         return float(translate_mm), float(rotate_deg)
 
     def stop(self) -> None:
@@ -369,6 +375,11 @@ class RosBackend:
     def insertion_mm(self) -> float:
         """The commanded insertion: the sum of all acknowledged translations (mm)."""
         return self._insertion_mm
+
+    @property
+    def robot_insertion_mm(self) -> float | None:
+        """The robot's own insertion from its last acknowledgement (mm); None before one."""
+        return self._robot_insertion_mm
 
     @property
     def camera(self) -> Camera | None:
