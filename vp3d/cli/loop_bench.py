@@ -16,24 +16,27 @@ _MODULES = {"seg2d": "seg2d_ms", "guidewire": "guidewire_ms", "tracking": "track
 
 def bench_loop(tasks: tuple[int, ...] | None = None, seed: int = 0,
                max_loops: int | None = None) -> dict:
-    """Run the pilot (Algorithm 1, shipped SA-UNet) for one episode per task in the kinematic
-    world on one core, and report over all loops of all episodes: the median time of each
+    """Run the pilot (Algorithm 1, shipped SA-UNet) for one episode per task in the physics
+    world (the benchmark's; the frames it renders are what the pilot meets) on one core, and
+    report over all loops of all episodes: the median time of each
     module, the loop's p50/p95 (2D segmentation + guidewire + tracking + registration +
     lifting + strategy; frames are rendered outside the timed part) in wall and thread CPU
     time, each task's p95, and how often the tip search fell back to the wide region and to
     the whole frame. Env: ``VP3D_PERF_LOOP_TASKS`` (default ``1,2,3,4,5``),
-    ``VP3D_PERF_LOOP_MAX`` (loops per episode, default 100)."""
+    ``VP3D_PERF_LOOP_MAX`` (loops per episode, default 100), ``VP3D_PERF_LOOP_WORLD``
+    (``sim``, the default, or ``kinematic``)."""
     import cv2
     import torch
 
     from vp3d.cli.harness import HarnessConfig, run_episode
-    from vp3d.cli.registry import make_method
+    from vp3d.cli.registry import make_method, preop_map
     from vp3d.phantoms import default_phantom
 
     if tasks is None:
         tasks = tuple(int(t) for t in os.environ.get("VP3D_PERF_LOOP_TASKS", "1,2,3,4,5")
                       .split(","))
     max_loops = int(os.environ.get("VP3D_PERF_LOOP_MAX", 100)) if max_loops is None else max_loops
+    world = os.environ.get("VP3D_PERF_LOOP_WORLD", "sim")
     threads = cv2.getNumThreads(), torch.get_num_threads()
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
@@ -59,7 +62,8 @@ def bench_loop(tasks: tuple[int, ...] | None = None, seed: int = 0,
 
             method.act = timed_act
             run_episode(phantom, task, phantom.task(task).target, method, seed,
-                        HarnessConfig(world="kinematic", max_loops=max_loops))
+                        HarnessConfig(world=world, max_loops=max_loops),
+                        tree=preop_map(phantom, "vp3d"))
             wide += int(getattr(method, "wide_frames", 0))
             full += int(getattr(method, "full_frames", 0))
     finally:
