@@ -20,7 +20,8 @@ instead and updates it each loop with two things the pilot knows:
 A small uniform share ``relocate`` of the predicted belief lets it recover when the tip shows up
 where the belief did not expect it. The estimate is the branch of the node of largest belief; the
 3D point is the nearest projected point of that branch around the node, computed as
-:func:`lift_tip` does (and moved to the viewing ray). The filter is deterministic; the tree's neighbourhood tables are cached per tree.
+:func:`lift_tip` does (and moved to the viewing ray). The filter is deterministic; the tree's
+neighbourhood tables are cached per tree.
 """
 
 from __future__ import annotations
@@ -219,6 +220,8 @@ class TipFilter:
 
     def update(self, tip_px: ArrayLike, camera: Camera, registration: _Registration | None,
                translate_mm: float = 0.0) -> Lifted:
+        """Predict with ``translate_mm`` (the robot's translation since the last update), weigh
+        with the tip pixel, and lift onto the node of largest belief (see the class docstring)."""
         tip = np.asarray(tip_px, np.float64).reshape(-1)
         if tip.shape != (2,) or not np.isfinite(tip).all():
             raise InputError(f"must be a finite (u, v) pixel, got {tip_px!r}", field="tip_px")
@@ -229,21 +232,18 @@ class TipFilter:
             first = lift_tip(tip, self.tree, camera, registration, params=self.lifting)
             prior = np.zeros(n)
             prior[first.node] = 1.0
-            prior = self.predict(prior, 0.0)
-            relocated = False
+            predicted = prior = self.predict(prior, 0.0)
         else:
             predicted = self.predict(self.belief, translate_mm)
             prior = (1 - self.params.relocate) * predicted + self.params.relocate / n
-        posterior = prior * self.likelihood(tip, camera, registration)
-        total = float(posterior.sum())
-        if not total > 0:   # the tip explains no node at all (far outside every tube)
-            posterior = self.likelihood(tip, camera, registration) + 1e-300
-            total = float(posterior.sum())
-        posterior /= total
+        likelihood = self.likelihood(tip, camera, registration)
+        posterior = prior * likelihood
+        if not posterior.sum() > 0:   # the tip explains no node at all (far outside every tube)
+            posterior = likelihood + 1e-300
+        posterior /= float(posterior.sum())
         node = int(np.argmax(posterior))
-        if self.belief is not None:
-            relocated = bool((1 - self.params.relocate) * predicted[node]
-                             < self.params.relocate / n)
+        relocated = self.belief is not None and bool(
+            (1 - self.params.relocate) * predicted[node] < self.params.relocate / n)
         self.belief = posterior
         near = _path_lengths(self.tree, node, self.params.point_mm)
         branch = self.tree.branch_ids
