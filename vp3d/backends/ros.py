@@ -173,9 +173,10 @@ class RosBackend:
       ``max_translate_mm`` / ``max_rotate_deg``, or one that would take the insertion outside
       ``[0, max_travel_mm]``: the robot's own insertion as its last acknowledgement reported
       it (before the first one, the per-command limit only: the wire may already be in, from
-      the operator's setup, and a first pull-back is legitimate). Otherwise it publishes the command with the next sequence
-      number and returns when the robot acknowledges that number as done. A REJECTED
-      acknowledgement raises ValueError (nothing moved); FAULT or STOPPED raise BackendError.
+      the operator's setup, and a first pull-back is legitimate). Otherwise it publishes the
+      command with the next sequence number and returns when the robot acknowledges that number
+      as done. A REJECTED acknowledgement raises ValueError (nothing moved); FAULT or STOPPED
+      raise BackendError.
       No acknowledgement within ``watchdog_s``, or a dropped connection, sends the e-stop and
       raises BackendError; the robot's state is then unknown, so every later command raises
       BackendError too (close and reconnect).
