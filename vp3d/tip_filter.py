@@ -58,8 +58,12 @@ __all__ = ["FilterParams", "TipFilter"]
 class FilterParams:
     """``window_mm``: the longest move along the tree in one loop (one command moves the tip
     up to ~12 mm; two when a frame was missed); ``gain``: the expected tip motion per mm of
-    commanded translation (friction and buckling lose some); ``motion_sigma``: the spread of
-    the tip motion as a fraction of the command, at least ``motion_sigma_min_mm``;
+    commanded translation; ``motion_sigma``: the spread of the tip motion as a fraction of the
+    command, at least ``motion_sigma_min_mm``. Measured in physics with
+    ``experiments/estimate_eval.py`` on the frame-by-frame lifting's 20-trial benchmark (17,137
+    vp3d and vp3d-plus translations): the true tip's change of depth along the tree over the
+    command has median 0.97 (25-75 %: 0.81-1.06), and a residual spread of 3.8 mm at 8-12 mm
+    commands (0.3 x 10 mm = 3 mm is the default);
     ``back_slack_mm`` / ``retract_slack_mm``: see the module docstring; ``sigma_px``: the 2D
     error outside the projected tube; ``relocate``: the uniform share of the predicted belief;
     ``point_mm``: the reported point is the nearest projected point (as :func:`lift_tip`
