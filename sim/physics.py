@@ -224,14 +224,6 @@ class WirePhysics:
                                 physicsClientId=self._client)
         return np.array(pb.getMatrixFromQuaternion(state[5])).reshape(3, 3)[:, 2]
 
-    # ------------------------------------------------------------------ state
-    def save(self) -> int:
-        """Snapshot of every body's state (restore with :meth:`restore`)."""
-        return pb.saveState(physicsClientId=self._client)
-
-    def restore(self, state_id: int) -> None:
-        pb.restoreState(stateId=state_id, physicsClientId=self._client)
-
     def close(self) -> None:
         """Disconnect the client; safe to call twice."""
         if not self._closed:

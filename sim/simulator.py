@@ -122,16 +122,18 @@ class Simulator:
         self._renderer: FluoroRenderer | None = None
         chain, direction = self._initial_chain()
         self._start_position, self._start_direction = chain[0], direction
-        self._physics = WirePhysics(lumen_obj_path(phantom), wire, physics, chain,
-                                    quat_from_z(direction))
-        self._initial_state = self._physics.save()
+        self._start_chain = chain
+        self._physics = self._new_physics()
+        self._physics_used = False
         self._max_insertion_mm = wire.length_mm - wire.dynamic_length_mm
-        self._chords = (OstiumChords(phantom.tree, physics.chord_margin_mm)
-                        if physics.ostium_chords else None)
         leaves = phantom.tree.leaves
         self._ends_mm = phantom.tree.points_mm[leaves]
         self._end_radii_mm = phantom.tree.radii_mm[leaves]
         self.reset(seed)
+
+    def _new_physics(self) -> WirePhysics:
+        return WirePhysics(lumen_obj_path(self.phantom), self.wire_params, self.physics_params,
+                           self._start_chain, quat_from_z(self._start_direction))
 
     def _initial_chain(self) -> tuple[Vec, Vec]:
         """Joint positions along the access vessel's centerline, from START_DEPTH_MM on."""
@@ -157,11 +159,19 @@ class Simulator:
         seeds = np.random.SeedSequence(self.seed).spawn(3)
         self._rng_imaging = np.random.default_rng(seeds[0])
         rng_wire, rng_motion = np.random.default_rng(seeds[1]), np.random.default_rng(seeds[2])
-        self._physics.restore(self._initial_state)
+        # An episode starts from nothing the last one left: a fresh PyBullet world (a
+        # restoreState keeps the contact caches, bullet3 #2982) and fresh ostium chords (each
+        # fork's chord is decided by the first path through it, and cached).
+        if self._physics_used:
+            self._physics.close()
+            self._physics = self._new_physics()
+        self._physics_used = True
+        p = self.physics_params
+        self._chords = (OstiumChords(self.phantom.tree, p.chord_margin_mm)
+                        if p.ostium_chords else None)
         roll = float(rng_wire.uniform(0.0, 2 * math.pi))
         tree = self.phantom.tree
         ahead = int(tree.containing_node(self._start_position + 12.0 * self._start_direction)[0])
-        p = self.physics_params
         self._track = BaseTrack(tree.points_mm, tree.path(tree.root, ahead), START_DEPTH_MM,
                                 tree.radii_mm, p.shaft_offset_mm, p.shaft_margin_mm,
                                 self._chords)

@@ -124,3 +124,27 @@ def test_navigate_writes_record_and_video(tmp_path):
     rec = json.loads(out.read_text())
     assert rec["method"] == "corkscrew" and rec["loops"] <= 6   # navigate: the method's name
     assert video.read_bytes()[:3] == b"GIF"
+
+
+@pytest.mark.slow
+def test_an_episode_in_a_reused_world_is_the_episode_in_a_fresh_one(phantom):
+    """``vp3d bench`` resets one world per worker and task for every episode. This record
+    parted from a fresh world's at loop 55: the simulator kept its ostium-chord cache (each
+    fork's chord, decided by the first path through it) across episodes. A reset now starts
+    from nothing the last episode left: fresh chords and a fresh PyBullet world."""
+    from vp3d.cli.harness import make_world
+    from vp3d.cli.registry import make_method, preop_map
+
+    tree, target = preop_map(phantom, "vp3d"), phantom.task(3).target
+    world = make_world(phantom, 3, 0, "sim")
+    try:
+        for seed in (0, 1, 2, 3):
+            reused = run_episode(phantom, 3, target, make_method("vp3d", seed), seed,
+                                 world=world, tree=tree)
+    finally:
+        world.close()
+    fresh = run_episode(phantom, 3, target, make_method("vp3d", 3), 3, tree=tree)
+    assert fresh.loops > 55
+    for field in ("truth_tip_mm", "estimated_tip_mm", "commands", "max_force_n", "sim_time_s",
+                  "final_error_mm", "success"):
+        assert getattr(reused, field) == getattr(fresh, field), field
