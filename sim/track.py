@@ -92,7 +92,9 @@ class OstiumChords:
     the centerline nodes from one parent radius before the fork to the first branch node outside
     the parent's radius are replaced by a straight chord, provided every point of the chord
     keeps ``margin_mm`` inside the lumen (``tree.lumen_clearance_mm``); else the centerline is
-    kept. ``tree`` is a :class:`vp3d.tree.VesselTree`; results are cached per fork.
+    kept. ``tree`` is a :class:`vp3d.tree.VesselTree`; results are cached per fork, so the first
+    path through a fork decides it (one that ends less than a parent radius past the fork gets
+    no chord there); the simulator makes a fresh instance per episode.
     """
 
     def __init__(self, tree, margin_mm: float = 0.6, min_turn_deg: float = 45.0):
