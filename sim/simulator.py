@@ -123,8 +123,7 @@ class Simulator:
         chain, direction = self._initial_chain()
         self._start_position, self._start_direction = chain[0], direction
         self._start_chain = chain
-        self._physics = self._new_physics()
-        self._physics_used = False
+        self._physics: WirePhysics | None = None   # built by reset
         self._max_insertion_mm = wire.length_mm - wire.dynamic_length_mm
         leaves = phantom.tree.leaves
         self._ends_mm = phantom.tree.points_mm[leaves]
@@ -162,10 +161,9 @@ class Simulator:
         # An episode starts from nothing the last one left: a fresh PyBullet world (a
         # restoreState keeps the contact caches, bullet3 #2982) and fresh ostium chords (each
         # fork's chord is decided by the first path through it, and cached).
-        if self._physics_used:
+        if self._physics is not None:
             self._physics.close()
-            self._physics = self._new_physics()
-        self._physics_used = True
+        self._physics = self._new_physics()
         p = self.physics_params
         self._chords = (OstiumChords(self.phantom.tree, p.chord_margin_mm)
                         if p.ostium_chords else None)
