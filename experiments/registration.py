@@ -20,9 +20,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+# ruff: noqa: E402 (the imports below must follow the thread settings)
+# The speed targets are for one core, so BLAS (numpy's OpenBLAS) gets one thread; it must be set
+# before numpy loads. On two threads the warm registration took 10.1 ms wall and 20.2 ms CPU
+# (its small solves gain nothing from a second thread), on one 7.9-9.4 ms.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 import numpy as np
 
@@ -158,6 +166,7 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                         np.linalg.norm(est - true_pts, axis=1)[in_view].mean())
                 frames.append({
                     "task": task, "k": k, "near_false_intersection": near,
+                    "junction_r": _junction_r(tree, truth_node, int(fil.node), sim.tip_mm),
                     "truth_branch": sim.branch_id, "constrained_branch": con.branch_id,
                     "naive_branch": nai.branch_id, "filter_branch": fil.branch_id,
                     "registered": res.converged,
@@ -177,6 +186,16 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
         finally:
             sim.close()
     return frames, times
+
+
+def _junction_r(tree, truth_node: int, node: int, tip_mm) -> tuple[float, float]:
+    """How far the lifted ``node`` is from ``truth_node`` along the tree, and the true tip
+    from the fork where their branches meet, both in radii of that fork (the branches share
+    one lumen there, so a wrong branch this close is a junction frame)."""
+    fork = int(tree.lowest_common_ancestor(truth_node, node))
+    r = float(tree.radii_mm[fork])
+    along = tree.path_length_mm(tree.path(truth_node, node))
+    return along / r, float(np.linalg.norm(np.asarray(tip_mm) - tree.points_mm[fork])) / r
 
 
 def _rate(x) -> str:
@@ -265,6 +284,13 @@ def main() -> None:
         add("correct branch near false intersections (tip within 15 px), filter / "
             "constrained / naive",
             f"{_rate((fb == tb)[near])} / {_rate((cb == tb)[near])} / {_rate((nb == tb)[near])}")
+        off = fb != tb
+        if off.any():
+            jr = np.array([f["junction_r"] for f in frames])[off]
+            add("filter's wrong-branch frames: lifted node to true node along the tree, true "
+                "tip to their fork (max, fork radii); 3D tip error (max, local radii)",
+                f"{off.sum()} frames: {jr[:, 0].max():.2f}, {jr[:, 1].max():.2f}; "
+                f"{col(frames, 'filter_err_r')[off].max():.2f}")
         wrong = nb != tb
         add("correct branch on the frames where the naive lifting is wrong, filter / "
             "constrained", f"{_rate((fb == tb)[wrong])} / {_rate((cb == tb)[wrong])}")

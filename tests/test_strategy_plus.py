@@ -20,16 +20,18 @@ A0, B0 = FORK + 1, FORK + 1 + N_BRANCH          # first nodes of branch A (route
 TARGET = A0 + N_BRANCH - 1
 
 
-def long_y():
-    """Trunk 0..100 along +z (1 mm apart), branch A leaning +x and B leaning -x (30 degrees)."""
+def long_y(radius_a_mm=3.0, radius_b_mm=3.0):
+    """Trunk 0..100 along +z (1 mm apart), branch A leaning +x and B leaning -x (30 degrees);
+    radius 3 mm, A and B as given."""
     trunk = np.stack([np.zeros(FORK + 1), np.zeros(FORK + 1), np.arange(FORK + 1.0)], axis=1)
     s = np.arange(1, N_BRANCH + 1.0)[:, None]
     a = trunk[-1] + s * [np.sin(np.pi / 6), 0, np.cos(np.pi / 6)]
     b = trunk[-1] + s * [-np.sin(np.pi / 6), 0, np.cos(np.pi / 6)]
     parents = np.concatenate([[-1], np.arange(FORK), [FORK], np.arange(A0, A0 + N_BRANCH - 1),
                               [FORK], np.arange(B0, B0 + N_BRANCH - 1)])
-    return VesselTree.from_arrays(np.vstack([trunk, a, b]), parents,
-                                  np.full(len(parents), 3.0))
+    radii = np.concatenate([np.full(FORK + 1, 3.0), np.full(N_BRANCH, radius_a_mm),
+                            np.full(N_BRANCH, radius_b_mm)])
+    return VesselTree.from_arrays(np.vstack([trunk, a, b]), parents, radii)
 
 
 @pytest.fixture
@@ -61,6 +63,32 @@ def test_advance_by_the_distance_to_the_next_fork(tree, node, step):
     s.step(at(tree, 0))
     cmd = s.step(at(tree, node))
     assert cmd.rule == "L13 forward" and cmd.translate_mm == pytest.approx(step, abs=1e-6)
+
+
+@pytest.mark.parametrize("radius_a_mm, radius_b_mm, step", [(1.5, 3.0, 10.0), (3.0, 1.5, 20.0),
+                                                          (3.0, 3.0, 20.0)])
+def test_short_steps_just_inside_a_side_branch(radius_a_mm, radius_b_mm, step):
+    """10 mm into the route's child: a side branch (narrower than its sibling) gets
+    enter_step_mm (10) until enter_mm (20) in, where a pushed wire falls back into the wider
+    vessel; the widest child gets the full step (20)."""
+    tree = long_y(radius_a_mm, radius_b_mm)
+    s = started(tree)
+    s.step(at(tree, 50))
+    cmd = s.step(at(tree, A0 + 9))
+    assert cmd.rule == "L13 forward" and cmd.translate_mm == pytest.approx(step, abs=1e-6)
+    assert s.step(at(tree, A0 + 24)).translate_mm == pytest.approx(20.0)   # 25 mm in
+
+
+def test_forward_after_a_retreat_crosses_the_fork_by_probe_mm_only(tree):
+    """L14: the L15 retreat left the tip approach_mm before the fork, so the advance is
+    approach_mm + probe_mm (8) even where the estimate lags 20 mm behind the fork."""
+    s = started(tree)
+    s.step(at(tree, 50))
+    s.step(at(tree, 97))
+    assert s.step(at(tree, B0 + 9)).rule == "L15 backward and rotate"
+    cmd = s.step(at(tree, FORK - 20))
+    assert cmd.rule == "L14 forward and rotate" and cmd.translate_mm == pytest.approx(8.0)
+    assert s.step(at(tree, FORK - 20)).translate_mm == pytest.approx(17.0)   # L13: to the fork
 
 
 def test_retreat_out_of_a_wrong_branch_in_one_command_and_roll_search(tree):

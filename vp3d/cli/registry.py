@@ -50,9 +50,13 @@ def check_method(name: str) -> None:
     load_factory(name)
 
 
-# The pilot claims arrival when its estimate is this close: inside the harness's 5 mm, because
-# the estimate lies on the centerline while the true tip can be up to a radius off it.
-PILOT_REACH_MM = 3.0
+# The pilot claims arrival only when its estimate is this close, well inside the harness's 5 mm:
+# the true tip rides the wall up to a radius off the centerline, and where the vessel runs along
+# the viewing ray the estimate lags the tip along it by up to ~6 mm (task 3, LAO 60). At 3 mm,
+# every claim the pilot made in the 20-trial benchmark was wrong (16 of 16, vp3d and vp3d-plus,
+# true tip 5.1-8.1 mm off): the harness ends a trial as soon as the true tip is in, so a claim
+# only ever comes when it is not (experiments/lift_trace.py shows one).
+PILOT_REACH_MM = 1.0
 
 
 def pilot_strategy(name: str):

@@ -10,6 +10,14 @@ truth) and changes only how far and how much each rule moves:
   cross it by ``probe_mm`` only, so a wrong branch is seen (M says "off path") while the tip is
   still shallow in it; never advance past the target node. Why: the loop count is dominated by
   straight runs taken 10 mm at a time and by deep excursions into wrong branches.
+* **Short steps just inside a side branch** (L6, L13, L14). For the first ``enter_mm`` past a
+  fork where the route takes a child narrower than its sibling, advance at most
+  ``enter_step_mm``. Why: in physics a 20 mm push from a tip just inside the left renal or the
+  superior mesenteric ostium buckles the wire back into the aorta (traced on task 1, where it
+  cost vp3d-plus a trial at the loop limit).
+* **Re-cross by probe_mm after a retreat** (L14). The L15 retreat left the tip ``approach_mm``
+  before the fork, so the first advance after it is at most ``approach_mm + probe_mm``, however
+  far behind the fork the estimate lags (a lagging estimate made it a 20 mm push past the fork).
 * **Retreat exactly out of a wrong branch** (L15). Back up by the tree distance from the tip to
   the path (where it left it) plus ``approach_mm``: one command instead of several c-steps, and
   no overshoot back past the previous fork.
@@ -57,7 +65,8 @@ class PlusParams:
     before/after it when backing out); ``probe_mm``: how far past a fork to cross it (more than
     M's tolerance needs to tell a wrong branch); ``aim_tol_deg``: do not roll when the estimated
     bend is this close to the wanted side; ``look_ahead_mm``: the route's child direction is
-    measured this far past the fork."""
+    measured this far past the fork; ``enter_step_mm``: longest advance within ``enter_mm``
+    past a fork into a side branch (the paper's mean c)."""
 
     base: BackwardForwardParams = field(default_factory=BackwardForwardParams)
     max_step_mm: float = 20.0
@@ -66,10 +75,12 @@ class PlusParams:
     probe_mm: float = 5.0
     aim_tol_deg: float = 30.0
     look_ahead_mm: float = 8.0
+    enter_mm: float = 20.0
+    enter_step_mm: float = 10.0
 
     def __post_init__(self) -> None:
         for name in ("max_step_mm", "min_step_mm", "approach_mm", "probe_mm", "aim_tol_deg",
-                     "look_ahead_mm"):
+                     "look_ahead_mm", "enter_mm", "enter_step_mm"):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
                 raise ValueError(f"PlusParams.{name} must be finite and > 0, got {value}")
@@ -103,6 +114,7 @@ class VP3DPlus(BackwardForward):
         self._roll_deg = 0.0                       # cumulative commanded roll
         self._fork_tries: dict[int, tuple[float, int]] = {}   # fork -> (first failed roll, n)
         self._extended: NDArray[np.int64] | None = None
+        self._radius_mm: dict[int, float] = {}
 
     # ------------------------------------------------------------------ geometry
     def _extend(self, path: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -145,7 +157,33 @@ class VP3DPlus(BackwardForward):
             step, crossing = pos.to_fork_mm + p.probe_mm, pos.fork_index
         else:
             step, crossing = math.inf, -1
+        if self._in_side_branch_mm(route, pos.arc_mm) < p.enter_mm:
+            step = min(step, p.enter_step_mm)
         return self._clip_step(min(step, max(pos.to_end_mm, p.min_step_mm))), crossing
+
+    def _in_side_branch_mm(self, route: NDArray[np.int64], arc_mm: float) -> float:
+        """How far the point at ``arc_mm`` lies into the side branch that ``route`` last took
+        (a child narrower than a sibling: where a pushed wire tends to fall back into the
+        wider vessel); inf when the last fork behind it was taken along its widest child."""
+        tree = self._tree
+        arc = route_arc_mm(tree, route)  # type: ignore[arg-type]
+        depth, nchild = tree.depth, tree.n_children  # type: ignore[union-attr]
+        behind = np.flatnonzero((nchild[route[:-1]] >= 2) & (depth[route[1:]] > depth[route[:-1]])
+                                & (arc[:-1] < arc_mm - 1e-9))
+        if not len(behind):
+            return math.inf
+        j = int(behind[-1])
+        widths = {int(c): self._branch_radius_mm(int(c)) for c in tree.children(int(route[j]))}
+        side = widths[int(route[j + 1])] < max(widths.values())
+        return float(arc_mm - arc[j]) if side else math.inf
+
+    def _branch_radius_mm(self, node: int) -> float:
+        """The median radius of the branch that holds ``node``."""
+        tree = self._tree
+        if node not in self._radius_mm:
+            ids = tree.branch_ids  # type: ignore[union-attr]
+            self._radius_mm[node] = float(np.median(tree.radii_mm[ids == ids[node]]))  # type: ignore
+        return self._radius_mm[node]
 
     # ------------------------------------------------------------------ motion hooks
     def _backward_on_path(self, obs: Observation) -> bool:
@@ -165,7 +203,10 @@ class VP3DPlus(BackwardForward):
         return self._route_step(obs, route)[0]
 
     def _advance_mm(self, obs: Observation) -> float:
-        return self._route_step(obs, self._extended)[0]  # type: ignore[arg-type]
+        step = self._route_step(obs, self._extended)[0]  # type: ignore[arg-type]
+        if not self._flag_on_path_last:   # L14: the L15 retreat left the tip approach_mm
+            step = min(step, self.plus.approach_mm + self.plus.probe_mm)   # before the fork
+        return step
 
     def _retreat_mm(self, obs: Observation) -> float:
         _, out_mm = self._climb(obs, self._extended)  # type: ignore[arg-type]
