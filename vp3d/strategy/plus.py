@@ -149,24 +149,25 @@ class VP3DPlus(BackwardForward):
     def _route_step(self, obs: Observation, route: NDArray[np.int64]) -> tuple[float, int]:
         """(advance, fork path index or -1 when the step does not cross a fork) on ``route``."""
         p = self.plus
-        pos = route_position(self._tree, route, route_arc_mm(self._tree, route),  # type: ignore
-                             obs.tip_mm)
+        arc = route_arc_mm(self._tree, route)  # type: ignore[arg-type]
+        pos = route_position(self._tree, route, arc, obs.tip_mm)  # type: ignore[arg-type]
         if pos.to_fork_mm > p.approach_mm + 0.5:
             step, crossing = pos.to_fork_mm - p.approach_mm, -1
         elif math.isfinite(pos.to_fork_mm):
             step, crossing = pos.to_fork_mm + p.probe_mm, pos.fork_index
         else:
             step, crossing = math.inf, -1
-        if self._in_side_branch_mm(route, pos.arc_mm) < p.enter_mm:
+        if self._in_side_branch_mm(route, arc, pos.arc_mm) < p.enter_mm:
             step = min(step, p.enter_step_mm)
         return self._clip_step(min(step, max(pos.to_end_mm, p.min_step_mm))), crossing
 
-    def _in_side_branch_mm(self, route: NDArray[np.int64], arc_mm: float) -> float:
-        """How far the point at ``arc_mm`` lies into the side branch that ``route`` last took
-        (a child narrower than a sibling: where a pushed wire tends to fall back into the
-        wider vessel); inf when the last fork behind it was taken along its widest child."""
+    def _in_side_branch_mm(self, route: NDArray[np.int64], arc: NDArray[np.float64],
+                           arc_mm: float) -> float:
+        """How far the point at ``arc_mm`` lies into the side branch that ``route`` (with its
+        :func:`route_arc_mm` ``arc``) last took (a child narrower than a sibling: where a pushed
+        wire tends to fall back into the wider vessel); inf when the last fork behind it was
+        taken along its widest child."""
         tree = self._tree
-        arc = route_arc_mm(tree, route)  # type: ignore[arg-type]
         depth, nchild = tree.depth, tree.n_children  # type: ignore[union-attr]
         behind = np.flatnonzero((nchild[route[:-1]] >= 2) & (depth[route[1:]] > depth[route[:-1]])
                                 & (arc[:-1] < arc_mm - 1e-9))
