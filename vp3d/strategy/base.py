@@ -145,13 +145,15 @@ class RoutePosition:
     """Where a point lies along a node path: ``index`` of the nearest path node, ``arc_mm``
     along the path (projected onto the nearest polyline segment), ``to_end_mm`` left to the
     path's last node, ``to_fork_mm`` to the next node ahead where the path *descends* through
-    a bifurcation (inf when none), ``fork_index`` that node's path index (-1 when none)."""
+    a bifurcation (inf when none), ``fork_index`` that node's path index (-1 when none),
+    ``past_fork_index`` the path index of the last such node behind the point (-1 when none)."""
 
     index: int
     arc_mm: float
     to_end_mm: float
     to_fork_mm: float
     fork_index: int
+    past_fork_index: int = -1
 
 
 def route_position(tree: VesselTree, path: IntArray, arc_mm: FloatArray,
@@ -168,9 +170,10 @@ def route_position(tree: VesselTree, path: IntArray, arc_mm: FloatArray,
                 s = float(arc_mm[j] + t * (arc_mm[j + 1] - arc_mm[j]))
                 break
     depth, nchild = tree.depth, tree.n_children
-    ahead = np.flatnonzero((nchild[path[:-1]] >= 2) & (depth[path[1:]] > depth[path[:-1]])
-                           & (arc_mm[:-1] >= s - 1e-9))
-    fork = int(ahead[0]) if len(ahead) else -1
+    forks = np.flatnonzero((nchild[path[:-1]] >= 2) & (depth[path[1:]] > depth[path[:-1]]))
+    ahead = arc_mm[forks] >= s - 1e-9
+    fork = int(forks[ahead][0]) if ahead.any() else -1
+    past = int(forks[~ahead][-1]) if (~ahead).any() else -1
     return RoutePosition(index=i, arc_mm=s, to_end_mm=float(arc_mm[-1] - s),
                          to_fork_mm=float(arc_mm[fork] - s) if fork >= 0 else math.inf,
-                         fork_index=fork)
+                         fork_index=fork, past_fork_index=past)

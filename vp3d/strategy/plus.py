@@ -114,7 +114,7 @@ class VP3DPlus(BackwardForward):
         self._roll_deg = 0.0                       # cumulative commanded roll
         self._fork_tries: dict[int, tuple[float, int]] = {}   # fork -> (first failed roll, n)
         self._extended: NDArray[np.int64] | None = None
-        self._radius_mm: dict[int, float] = {}
+        self._radius_mm: dict[int, float] = {}     # branch id -> median radius
 
     # ------------------------------------------------------------------ geometry
     def _extend(self, path: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -157,34 +157,28 @@ class VP3DPlus(BackwardForward):
             step, crossing = pos.to_fork_mm + p.probe_mm, pos.fork_index
         else:
             step, crossing = math.inf, -1
-        if self._in_side_branch_mm(route, arc, pos.arc_mm) < p.enter_mm:
+        if self._in_side_branch(route, pos.past_fork_index) and \
+                pos.arc_mm - arc[pos.past_fork_index] < p.enter_mm:
             step = min(step, p.enter_step_mm)
         return self._clip_step(min(step, max(pos.to_end_mm, p.min_step_mm))), crossing
 
-    def _in_side_branch_mm(self, route: NDArray[np.int64], arc: NDArray[np.float64],
-                           arc_mm: float) -> float:
-        """How far the point at ``arc_mm`` lies into the side branch that ``route`` (with its
-        :func:`route_arc_mm` ``arc``) last took (a child narrower than a sibling: where a pushed
-        wire tends to fall back into the wider vessel); inf when the last fork behind it was
-        taken along its widest child."""
-        tree = self._tree
-        depth, nchild = tree.depth, tree.n_children  # type: ignore[union-attr]
-        behind = np.flatnonzero((nchild[route[:-1]] >= 2) & (depth[route[1:]] > depth[route[:-1]])
-                                & (arc[:-1] < arc_mm - 1e-9))
-        if not len(behind):
-            return math.inf
-        j = int(behind[-1])
-        widths = {int(c): self._branch_radius_mm(int(c)) for c in tree.children(int(route[j]))}
-        side = widths[int(route[j + 1])] < max(widths.values())
-        return float(arc_mm - arc[j]) if side else math.inf
+    def _in_side_branch(self, route: NDArray[np.int64], j: int) -> bool:
+        """``route`` leaves its fork at path index ``j`` into a child narrower than a sibling
+        (a side branch, where a pushed wire tends to fall back into the wider vessel); False
+        for ``j`` -1 (no fork)."""
+        if j < 0:
+            return False
+        children = self._tree.children(int(route[j]))  # type: ignore[union-attr]
+        widths = [self._branch_radius_mm(int(c)) for c in children]
+        return self._branch_radius_mm(int(route[j + 1])) < max(widths)
 
     def _branch_radius_mm(self, node: int) -> float:
         """The median radius of the branch that holds ``node``."""
-        tree = self._tree
-        if node not in self._radius_mm:
-            ids = tree.branch_ids  # type: ignore[union-attr]
-            self._radius_mm[node] = float(np.median(tree.radii_mm[ids == ids[node]]))  # type: ignore
-        return self._radius_mm[node]
+        ids, radii = self._tree.branch_ids, self._tree.radii_mm  # type: ignore[union-attr]
+        branch = int(ids[node])
+        if branch not in self._radius_mm:
+            self._radius_mm[branch] = float(np.median(radii[ids == branch]))
+        return self._radius_mm[branch]
 
     # ------------------------------------------------------------------ motion hooks
     def _backward_on_path(self, obs: Observation) -> bool:
