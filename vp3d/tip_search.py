@@ -1,6 +1,6 @@
 """Where the pilot looks for the guidewire tip in each frame, cheapest search first.
 
-The SA-UNet costs ~8 ms on a 64 px region of interest but ~0.4 s on a whole 512 x 512 frame on
+The SA-UNet costs ~5 ms on a 64 px region of interest but ~0.2 s on a whole 512 x 512 frame on
 one core, so the loop segments small regions where the tip should be: the map predicts where
 the last command took it (:func:`predict_tip_px`: that far along the tree from the lifted node,
 one prediction per branch it may have taken at a fork), and the last tracked tip is the

@@ -6,7 +6,13 @@ import torch
 
 from vp3d.perception.guidewire import WEIGHTS_PATH, GuidewireSegmenter, roi_box
 from vp3d.perception.guidewire_bench import bench_guidewire
-from vp3d.perception.saunet import DropBlock2d, SAUNet, SpatialAttention, count_parameters
+from vp3d.perception.saunet import (
+    DropBlock2d,
+    SAUNet,
+    SpatialAttention,
+    count_parameters,
+    inference_copy,
+)
 from vp3d.perception.train_seg import dice
 
 
@@ -53,6 +59,36 @@ def test_dropblock_drops_blocks_in_training_only():
     assert 0.1 < dropped < 0.3
     # The kept activations are rescaled so that the expected sum is unchanged.
     assert y.sum().item() == pytest.approx(x.sum().item(), rel=1e-4)
+
+
+def test_inference_copy_gives_the_eval_logits_and_leaves_the_model_alone():
+    torch.manual_seed(0)
+    model = SAUNet()
+    with torch.no_grad():      # BatchNorm statistics that are not the identity
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    model.train()
+    net = inference_copy(model)
+    kinds = {type(m) for m in net.modules()}
+    assert torch.nn.BatchNorm2d not in kinds and DropBlock2d not in kinds
+    assert model.training and any(isinstance(m, DropBlock2d) for m in model.modules())
+    x = torch.rand(2, 1, 64, 96)
+    with torch.inference_mode():
+        want = model.eval()(x)
+        got = net(x.contiguous(memory_format=torch.channels_last))
+    assert got.shape == want.shape
+    assert torch.allclose(got, want, atol=1e-4)
+
+
+def test_segmenter_masks_equal_the_eval_model_masks(rendered, segmenter):
+    x = torch.from_numpy(((rendered.image - 0.5) / 0.25).astype(np.float32))[None, None]
+    with torch.inference_mode():
+        want = torch.sigmoid(segmenter.model.eval()(x))[0, 0].numpy() > 0.5
+    assert np.array_equal(segmenter.segment(rendered.image), want)
 
 
 @pytest.fixture(scope="module")

@@ -96,3 +96,30 @@ def test_params_are_validated():
         VesselParams(weights=(1.0, 2.0))
     with pytest.raises(ValueError):
         VesselParams(work_scale=2.0)
+
+
+
+
+def test_gradient_does_not_depend_on_memory_alignment(frames, monkeypatch):
+    # cv2.magnitude rounded differently with the alignment of its input buffers, which the
+    # heap decides, so the segmentation used to differ in the last bit from run to run. Here
+    # the Sobel outputs are placed at chosen offsets from a 64-byte boundary.
+    import cv2
+
+    from vp3d.perception import vessels2d
+
+    image = np.ascontiguousarray(frames[1].image[::2, ::2], np.float32)
+    sobel = cv2.Sobel
+    results = []
+    for offset in range(16):
+        def placed(*args, offset=offset, **kwargs):
+            out = sobel(*args, **kwargs)
+            buf = np.empty(out.size + 32, np.float32)
+            start = (-(buf.ctypes.data // 4) + offset) % 16
+            moved = buf[start:start + out.size].reshape(out.shape)
+            moved[:] = out
+            return moved
+
+        monkeypatch.setattr(vessels2d.cv2, "Sobel", placed)
+        results.append(vessels2d._grad(image))
+    assert all(np.array_equal(r, results[0]) for r in results[1:])

@@ -144,19 +144,19 @@ def analyze_wire(mask: object, params: EndpointParams = EndpointParams(),
         region = as_mask(region)
         if region.shape != m.shape:
             raise ValueError(f"region shape {region.shape} != mask shape {m.shape}")
-        m = m & region
     full = np.zeros((H, W), bool)
     none = WireSkeleton(full, np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64),
                         np.zeros(0, bool))
-    u8 = m.astype(np.uint8)
-    x, y, w, h = cv2.boundingRect(u8)
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(m).view(np.uint8))
     if w == 0 or h == 0:
         return none
     # Work on the mask's bounding box, with a margin for the closing (and 1 px more, so the
     # skeleton may end at the image border).
     pad = params.close_px + 1
     x0, y0, x1, y1 = max(x - pad, 0), max(y - pad, 0), min(x + w + pad, W), min(y + h + pad, H)
-    crop = u8[y0:y1, x0:x1].copy()
+    crop = m[y0:y1, x0:x1].astype(np.uint8)
+    if region is not None:
+        crop &= region[y0:y1, x0:x1]
     n, labels, stats, _ = cv2.connectedComponentsWithStats(crop, connectivity=8)
     small = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] < params.min_area_px) + 1
     if len(small):
@@ -174,10 +174,13 @@ def analyze_wire(mask: object, params: EndpointParams = EndpointParams(),
     near = (rr + y0 <= b) | (rr + y0 >= H - 1 - b) | (cc + x0 <= b) | (cc + x0 >= W - 1 - b)
     keep = graph.sizes[graph.comp] >= params.min_length_px      # per skeleton pixel
     if region is not None:
-        # Outside the region, dilated by border_px: the pixels near the region's boundary.
-        outside = cv2.dilate((~region).astype(np.uint8),
+        # Outside the region, dilated by border_px: the pixels near the region's boundary
+        # (computed on the crop grown by border_px, which is exact inside the crop).
+        wy0, wx0 = max(y0 - b, 0), max(x0 - b, 0)
+        window = ~region[wy0:min(y1 + b, H), wx0:min(x1 + b, W)]
+        outside = cv2.dilate(window.view(np.uint8),
                              cv2.getStructuringElement(cv2.MORPH_RECT, (2 * b + 1, 2 * b + 1)))
-        cut = outside[rr + y0, cc + x0].astype(bool)
+        cut = outside[rr + y0 - wy0, cc + x0 - wx0].astype(bool)
         near |= cut
         # A piece the region's boundary cuts is the visible end of a longer wire (a tip just
         # inside a region after a pull-back), not a speck: it needs only cut_length_px.

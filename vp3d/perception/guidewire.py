@@ -1,11 +1,12 @@
 """Guidewire segmentation for the control loop: the shipped SA-UNet, full frame or an ROI.
 
-The full frame (~0.5 s on one core at 512 x 512) is only for initialisation; each later frame
-runs on a ``roi_px`` square around the last tip (the default 64 px aims at the 10 ms one-core
-budget, ~6 ms measured on a lightly loaded core; 96 or 128 give more room for fast tip motion
-at 2-4x the cost). The network is fully
-convolutional, so inside the ROI the result matches the full-frame one except within a few
-pixels of the ROI's border.
+The full frame (~0.22 s on one core at 512 x 512) is only for initialisation; each later
+frame runs on a ``roi_px`` square around the last tip (the default 64 px aims at the 10 ms
+one-core budget, ~4.8 ms measured; 96 or 128 give more room for fast tip motion at 2-3x the
+cost). The segmenter runs an :func:`~vp3d.perception.saunet.inference_copy` of the model
+(BatchNorm folded, channels-last), whose masks equal the eval-mode model's. The network is
+fully convolutional, so inside the ROI the result matches the full-frame one except within a
+few pixels of the ROI's border.
 
 Input images are detector intensities in [0, 1] (bright = unattenuated), as
 :class:`vp3d.interfaces.Frame` carries them; a fixed normalisation keeps the ROI and the full
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from vp3d.perception.saunet import SAUNet, SAUNetConfig
+from vp3d.perception.saunet import SAUNet, SAUNetConfig, inference_copy
 
 __all__ = ["GuidewireSegmenter", "WEIGHTS_PATH", "normalise", "roi_box"]
 
@@ -51,9 +52,10 @@ class GuidewireSegmenter:
     """Segments the guidewire in fluoroscopy frames.
 
     ``weights``: a state_dict file (default: the shipped ``weights/saunet.pt``, read offline), or
-    pass a ready ``model``. ``threads``: sets ``torch.set_num_threads`` at construction (None
-    leaves torch's setting alone). ``roi_px``: side of the region of interest (a multiple of 8).
-    ``threshold``: on the wire probability.
+    pass a ready ``model`` (kept as ``model``; the segmenter runs an :func:`inference_copy` of
+    it taken here, so later training of ``model`` needs a new segmenter). ``threads``: sets
+    ``torch.set_num_threads`` at construction (None leaves torch's setting alone). ``roi_px``:
+    side of the region of interest (a multiple of 8). ``threshold``: on the wire probability.
     """
 
     def __init__(self, weights: str | Path | None = None, *, model: SAUNet | None = None,
@@ -68,6 +70,7 @@ class GuidewireSegmenter:
             state = torch.load(path, map_location="cpu", weights_only=True)
             model.load_state_dict({k: v.float() for k, v in state.items()})
         self.model = model
+        self._net = inference_copy(model)
         self.roi_px, self.threshold = int(roi_px), float(threshold)
         self._logit = float(np.log(threshold / (1 - threshold)))
 
@@ -78,13 +81,9 @@ class GuidewireSegmenter:
         x = normalise(image)
         if ph or pw:
             x = np.pad(x, ((0, ph), (0, pw)), mode="reflect" if min(h, w) > 8 else "edge")
-        was_training = self.model.training
-        self.model.eval()
-        try:
-            with torch.inference_mode():
-                logits = self.model(torch.from_numpy(np.ascontiguousarray(x))[None, None])
-        finally:
-            self.model.train(was_training)
+        with torch.inference_mode():
+            x_t = torch.from_numpy(np.ascontiguousarray(x))[None, None]
+            logits = self._net(x_t.contiguous(memory_format=torch.channels_last))
         return torch.sigmoid(logits[0, 0, :h, :w]).numpy()
 
     def segment(self, image: ArrayLike, roi_center_px: ArrayLike | None = None

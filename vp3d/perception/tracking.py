@@ -109,7 +109,8 @@ class TipTracker:
             return None
         if r is not None and r.shape != m.shape:
             return None
-        fill = float(m.mean()) if r is None else float(m[r].mean()) if r.any() else 0.0
+        inside = m.size if r is None else np.count_nonzero(r)
+        fill = np.count_nonzero(m if r is None else m & r) / inside if inside else 0.0
         if fill == 0.0 or fill > self.params.max_fill:
             return None
         wire = analyze_wire(m, self.params.endpoint, region=r)

@@ -121,7 +121,10 @@ def _rect(k: int) -> np.ndarray:
 
 
 def _grad(a: np.ndarray) -> np.ndarray:
-    return cv2.magnitude(cv2.Sobel(a, cv2.CV_32F, 1, 0), cv2.Sobel(a, cv2.CV_32F, 0, 1))
+    gx, gy = cv2.Sobel(a, cv2.CV_32F, 1, 0), cv2.Sobel(a, cv2.CV_32F, 0, 1)
+    # Not cv2.magnitude: its result differs in the last bit with the alignment of its input
+    # buffers (which the heap decides), and so did the whole segmentation, run to run.
+    return np.sqrt(gx * gx + gy * gy)
 
 
 def _up(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
