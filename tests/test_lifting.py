@@ -191,3 +191,38 @@ def test_after_an_advance_the_tip_is_not_lifted_far_behind_the_previous_node():
     assert held.branch_id == tree.branch_ids[10]               # the trunk, 20 mm behind
     assert pushed.node in set(y_nodes.tolist())
     assert np.linalg.norm(pushed.point_mm - (0.0, 12.0, 50.0)) < 1.5
+
+
+def test_along_ambiguity_is_radius_times_tan_inclination(phantom):
+    from vp3d.lifting import along_ambiguity_mm
+
+    camera = phantom.camera(phantom.task(1).view)
+    point = np.zeros(3)
+    ray = point - camera.source_mm
+    ray /= np.linalg.norm(ray)
+    across = np.cross(ray, [1.0, 0.0, 0.0])
+    across /= np.linalg.norm(across)
+    assert along_ambiguity_mm(camera, point, across, 3.0) == pytest.approx(0.0, abs=1e-9)
+    assert along_ambiguity_mm(camera, point, across + ray, 3.0) == pytest.approx(3.0)
+    assert along_ambiguity_mm(camera, point, -ray, 3.0) == np.inf
+
+
+def test_pilot_claims_arrival_only_where_the_task_view_shows_it(phantom):
+    # Of the five task views only LAO 60 foreshortens the vessel at the target (the right
+    # subclavian runs nearly along the ray: ~10 mm of ambiguity in a 4.6 mm vessel).
+    from vp3d.cli.registry import pilot_strategy
+    from vp3d.interfaces import Frame
+    from vp3d.methods import Briefing
+    from vp3d.pilot import Pilot
+
+    visible = {}
+    for number in range(1, 6):
+        task = phantom.task(number)
+        camera = phantom.camera(task.view)
+        pilot = Pilot(pilot_strategy("vp3d"), seed=0, segmenter=object())
+        pilot.reset(Briefing(tree=phantom.tree, camera=camera,
+                             target_mm=phantom.target_mm(task.target), target_name=task.target,
+                             r_th_mm=5.0, max_loops=10))
+        frame = Frame(image=np.zeros((512, 512), np.float32), camera=camera, t_s=0.0)
+        visible[number] = pilot._reach_visible(frame)
+    assert visible == {1: True, 2: True, 3: False, 4: True, 5: True}

@@ -4,7 +4,14 @@ the documented choices, holding without a usable estimate, and determinism with 
 import numpy as np
 import pytest
 
-from vp3d.strategy import BackwardForward, BackwardForwardParams, Command, Observation, Strategy
+from vp3d.strategy import (
+    BackwardForward,
+    BackwardForwardParams,
+    Command,
+    Observation,
+    Strategy,
+    VP3DPlus,
+)
 from vp3d.tree import VesselTree
 
 FORK = 40          # trunk 0..40 along +z (1 mm apart), then two 40 mm branches
@@ -72,6 +79,16 @@ def test_L2_reached_within_r_th_says_done(tree):
     assert cmd.done and cmd.pair == (0.0, 0.0) and cmd.rule == "L2 reached"
     assert not s.step(Observation(tip_node=TARGET, tip_mm=tree.points_mm[TARGET] + [0, 5.1, 0])
                       ).done
+
+
+@pytest.mark.parametrize("make", [BackwardForward, VP3DPlus])
+def test_no_arrival_claim_where_the_view_cannot_show_it(tree, make):
+    s = make()
+    s.reset(tree, TARGET, np.random.default_rng(0))
+    at_target = tree.points_mm[TARGET]
+    cmd = s.step(Observation(tip_node=TARGET, tip_mm=at_target, reach_visible=False))
+    assert not cmd.done and cmd.rule != "L2 reached"
+    assert s.step(Observation(tip_node=TARGET, tip_mm=at_target)).done
 
 
 def test_L5_backward_while_on_the_path(tree):

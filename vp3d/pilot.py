@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vp3d.interfaces import Frame
-from vp3d.lifting import LiftingParams, lift_tip
+from vp3d.lifting import LiftingParams, along_ambiguity_mm, lift_tip
 from vp3d.methods import Action, Briefing
 from vp3d.perception.tracking import TipTracker, TrackerParams
 from vp3d.perception.vessels2d import VesselParams, segment_vessels
@@ -54,7 +54,13 @@ class PilotParams:
     measured on rendered frames); ``tip_filter``: the lifting filter's parameters, None to lift
     frame by frame instead (:func:`~vp3d.lifting.lift_tip` from the last node, with
     ``max_travel_mm`` and the sign of the last command); ``lifting``: the frame-by-frame
-    lifting's parameters (the filter uses them for a first frame)."""
+    lifting's parameters (the filter uses them for a first frame);
+    ``max_reach_ambiguity_mm``: the strategy may claim arrival only where a tip across the
+    lumen at the target shows along the vessel by at most this much
+    (:func:`~vp3d.lifting.along_ambiguity_mm` of the registered vessel ``reach_axis_mm``
+    behind the target; half the paper's 5 mm r_th). Where the view foreshortens the vessel
+    more, one frame cannot place the tip at the target (the right subclavian in LAO 60: about
+    10 mm), so the pilot does not claim and the operator confirms arrival."""
 
     nonrigid: bool = False
     max_travel_mm: float = 25.0
@@ -72,12 +78,16 @@ class PilotParams:
     registration: RegistrationParams = RegistrationParams(min_inlier_ratio=0.4)
     lifting: LiftingParams = LiftingParams()
     tip_filter: FilterParams | None = FilterParams()
+    max_reach_ambiguity_mm: float = 2.5
+    reach_axis_mm: float = 5.0
 
     def __post_init__(self) -> None:
         if not (self.max_travel_mm > 0 and self.lost_retreat_mm >= 0 and self.lost_hold >= 0
-                and self.history >= 0 and self.register_every >= 1):
+                and self.history >= 0 and self.register_every >= 1
+                and self.max_reach_ambiguity_mm > 0 and self.reach_axis_mm > 0):
             raise ValueError("PilotParams: need max_travel_mm > 0, lost_retreat_mm >= 0, "
-                             "lost_hold >= 0, history >= 0, register_every >= 1")
+                             "lost_hold >= 0, history >= 0, register_every >= 1, "
+                             "max_reach_ambiguity_mm > 0, reach_axis_mm > 0")
 
 
 class _Timer:
@@ -243,8 +253,27 @@ class Pilot:
         # After diverged_hold loops of divergence, go on with the last good pose.
         ok = registration_ok or self._diverged > self.params.diverged_hold
         obs = Observation(tip_node=lifted.node, tip_mm=tip, tip_found=True,
-                          registration_ok=ok, tip_history_mm=history)
+                          registration_ok=ok, tip_history_mm=history,
+                          reach_visible=self._reach_visible(frame))
         return obs, tuple(float(x) for x in tip)
+
+    def _reach_visible(self, frame: Frame) -> bool:
+        """Whether this view can show the tip at the target (see ``max_reach_ambiguity_mm``)."""
+        tree, target = self.briefing.tree, self._target_node
+        points = self._registered_points()
+        behind, walked = target, 0.0
+        while walked < self.params.reach_axis_mm and tree.parents[behind] >= 0:
+            walked += float(np.linalg.norm(points[behind] - points[tree.parents[behind]]))
+            behind = int(tree.parents[behind])
+        if behind == target:       # the target is the root: its first child gives the axis
+            children = tree.children(target)
+            if len(children) == 0:
+                return True
+            behind = int(children[0])
+        axis = points[target] - points[behind]
+        ambiguity = along_ambiguity_mm(frame.camera, points[target], axis,
+                                       float(tree.radii_mm[target]))
+        return ambiguity <= self.params.max_reach_ambiguity_mm
 
     def _search(self):
         """A bounded search for a lost tip: first undo the motion that lost it (a tip pulled

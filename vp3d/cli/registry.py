@@ -55,7 +55,11 @@ def check_method(name: str) -> None:
 # the viewing ray the estimate lags the tip along it by up to ~6 mm (task 3, LAO 60). At 3 mm,
 # every claim the pilot made in the 20-trial benchmark was wrong (16 of 16, vp3d and vp3d-plus,
 # true tip 5.1-8.1 mm off): the harness ends a trial as soon as the true tip is in, so a claim
-# only ever comes when it is not (experiments/lift_trace.py shows one).
+# only ever comes when it is not (experiments/lift_trace.py shows one). Where the view
+# foreshortens the vessel at the target (task 3), the pilot does not claim at all
+# (PilotParams.max_reach_ambiguity_mm): vp3d-plus's short final steps brought its estimate
+# within 1 mm there while the true tip was 6-10 mm on (1 of 100 benchmark trials, 4 of 100 in
+# generalization).
 PILOT_REACH_MM = 1.0
 
 

@@ -133,7 +133,8 @@ class BackwardForward:
     """Algorithm 1 of the paper (see the module docstring for the listing and our choices).
 
     ``reset(tree, target_node, rng)`` once per episode, then ``step(obs)`` once per loop; the
-    answer is ``done`` once the estimated tip is within ``r_th_mm`` of the target point.
+    answer is ``done`` once the estimated tip is within ``r_th_mm`` of the target point (and
+    the view can show it there: ``Observation.reach_visible``).
     """
 
     name = "vp3d"
@@ -190,7 +191,8 @@ class BackwardForward:
         if self._path is None or self._replan_pending:   # p_s (L1), or L7 after the command
             self._plan(obs)
             self._replan_pending = False
-        if float(np.linalg.norm(obs.tip_mm - self.target_mm)) <= self.params.r_th_mm:
+        if obs.reach_visible and float(
+                np.linalg.norm(obs.tip_mm - self.target_mm)) <= self.params.r_th_mm:
             cmd = Command(0.0, 0.0, done=True, rule="L2 reached")
         elif self._flag_back:
             cmd = self._backward_phase(obs)

@@ -43,7 +43,10 @@ class Observation:
     registration did not converge (the lifted tip is then not trusted); ``tip_history_mm``:
     (K, 3) earlier estimates, oldest first (may be empty); ``tip_direction``: optional unit
     vector, the estimated direction the angled tip points to (e.g. the skeleton's distal
-    segment lifted onto the vessel), None when unknown.
+    segment lifted onto the vessel), None when unknown; ``reach_visible``: False when this
+    view cannot show the tip at the target (the vessel there is so foreshortened that a tip
+    anywhere across its lumen may lie several mm along it): the strategy then never claims
+    arrival (the operator confirms it).
 
     When ``usable`` is False, ``tip_node`` and ``tip_mm`` are ignored (build one with
     :meth:`lost`).
@@ -55,6 +58,7 @@ class Observation:
     registration_ok: bool = True
     tip_history_mm: FloatArray | None = None
     tip_direction: FloatArray | None = None
+    reach_visible: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tip_node", int(self.tip_node))
