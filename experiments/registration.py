@@ -97,7 +97,7 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
     result (a rigid chain, whose result the lifting uses, and a non-rigid chain, timed), the
     rendered tip lifted constrained and naive."""
     from vp3d.sim import MotionParams, SimulationError, Simulator
-    from vp3d.sim.oracle import Oracle
+    from vp3d.sim.oracle import Oracle, bring_into_view
 
     ph = default_phantom()
     tree = ph.tree
@@ -113,9 +113,17 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
         cam = sim.camera
         fis = false_intersections(tree, cam)
         fi_px = np.array([f.pixel for f in fis]).reshape(-1, 2)
-        oracle = Oracle(tree, ph.target_mm(ph.task(task).target))
+        target_mm = ph.target_mm(ph.task(task).target)
+        # As the benchmark starts a trial: the wire driven (unrecorded) until its tip is on
+        # the route and well inside the view; the frames before show no tip to lift.
+        if bring_into_view(sim, tree, target_mm, margin_px=100.0, near_mm=15.0,
+                           max_commands=150) is None:
+            print(f"task {task}: the wire did not reach the view; no lifting frames")
+            sim.close()
+            continue
+        oracle = Oracle(tree, target_mm)
         res = res_nr = None
-        prev = tree.root
+        prev = None
         sent_mm = 0.0
         belief = TipFilter(tree)   # the pilot's default lifting
         k = 0
@@ -141,11 +149,16 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                     times["nonrigid_cpu_ms"].append(1e3 * cpu_nr)
                 tip_px = sim.render().tip_px
                 truth_node = int(tree.containing_node(sim.tip_mm)[0])
-                # The first frame: the wire is somewhere within 80 mm of the entry.
-                travel = 80.0 if k == 0 else None
+                if not cam.in_image(np.asarray(tip_px, float)[None], margin_px=4.0)[0]:
+                    # The tip left the view: nothing to lift (the pilot searches for it).
+                    command = oracle.act(sim.tip_mm, sim.tip_direction)
+                    sent_mm += float(command[0])
+                    sim.command(*command)
+                    continue
                 c0 = time.process_time()
-                # As the pilot lifts: with the sign of the last command (the robot's own).
-                con = lift_tip(tip_px, tree, cam, res, previous_node=prev, max_travel_mm=travel,
+                # As the pilot lifts: with the sign of the last command (the robot's own); the
+                # first frame unconstrained.
+                con = lift_tip(tip_px, tree, cam, res, previous_node=prev,
                                retracting=sent_mm < 0, advancing=sent_mm > 0)
                 times["lift_cpu_ms"].append(1e3 * (time.process_time() - c0))
                 c0 = time.process_time()
