@@ -98,8 +98,6 @@ def test_params_are_validated():
         VesselParams(work_scale=2.0)
 
 
-
-
 def test_gradient_does_not_depend_on_memory_alignment(frames, monkeypatch):
     # cv2.magnitude rounded differently with the alignment of its input buffers, which the
     # heap decides, so the segmentation used to differ in the last bit from run to run. Here
