@@ -90,6 +90,21 @@ class PilotParams:
                              "max_reach_ambiguity_mm > 0, reach_axis_mm > 0")
 
 
+def _axis_behind(tree, target: int, axis_mm: float) -> int | None:
+    """The node ``axis_mm`` of tree length behind ``target`` toward the entry (the target's
+    first child when it is the root; None for a lone node): with the target, the vessel's axis
+    there."""
+    pts, parents = tree.points_mm, tree.parents
+    behind, walked = target, 0.0
+    while walked < axis_mm and parents[behind] >= 0:
+        walked += float(np.linalg.norm(pts[behind] - pts[parents[behind]]))
+        behind = int(parents[behind])
+    if behind != target:
+        return behind
+    children = tree.children(target)
+    return int(children[0]) if len(children) else None
+
+
 class _Timer:
     def __init__(self) -> None:
         self.ms: dict[str, float] = {}
@@ -141,6 +156,8 @@ class Pilot:
         self._transform = np.eye(4)
         self._displacements = np.zeros_like(self._points)
         self._registration = None
+        self._registered: tuple[object, np.ndarray | None] = (None, None)
+        self._reach_axis = _axis_behind(tree, self._target_node, self.params.reach_axis_mm)
         self._diverged = 0
         self._node: int | None = None
         self._history: list[np.ndarray] = []
@@ -205,9 +222,13 @@ class Pilot:
                               self.params.search.max_predictions) or [self.tracker.tip_px]
 
     def _registered_points(self) -> np.ndarray:
+        """The tree under the current registration (computed once per registration)."""
         if self._registration is None:
             return self._points
-        return self._registration.registered_points_mm(self._points)
+        if self._registered[0] is not self._registration:
+            self._registered = (self._registration,
+                                self._registration.registered_points_mm(self._points))
+        return self._registered[1]
 
     def _register(self, vessels, frame: Frame) -> bool:
         """Register warm from the last good pose; False (this loop) when it diverged."""
@@ -259,20 +280,13 @@ class Pilot:
 
     def _reach_visible(self, frame: Frame) -> bool:
         """Whether this view can show the tip at the target (see ``max_reach_ambiguity_mm``)."""
-        tree, target = self.briefing.tree, self._target_node
+        if self._reach_axis is None:
+            return True
+        target = self._target_node
         points = self._registered_points()
-        behind, walked = target, 0.0
-        while walked < self.params.reach_axis_mm and tree.parents[behind] >= 0:
-            walked += float(np.linalg.norm(points[behind] - points[tree.parents[behind]]))
-            behind = int(tree.parents[behind])
-        if behind == target:       # the target is the root: its first child gives the axis
-            children = tree.children(target)
-            if len(children) == 0:
-                return True
-            behind = int(children[0])
-        axis = points[target] - points[behind]
-        ambiguity = along_ambiguity_mm(frame.camera, points[target], axis,
-                                       float(tree.radii_mm[target]))
+        ambiguity = along_ambiguity_mm(frame.camera, points[target],
+                                       points[target] - points[self._reach_axis],
+                                       float(self.briefing.tree.radii_mm[target]))
         return ambiguity <= self.params.max_reach_ambiguity_mm
 
     def _search(self):
