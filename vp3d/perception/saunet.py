@@ -143,10 +143,10 @@ def inference_copy(model: SAUNet) -> SAUNet:
     """An eval-mode copy of ``model`` for inference only: each BatchNorm (with its running
     statistics) folded into the convolution before it, the DropBlocks (the identity in eval
     mode) removed, and the weights in channels-last layout (feed it channels-last input). Its
-    logits equal ``model.eval()``'s up to float rounding (about 1e-5). On one core the folding
-    made it 1.25x (64 px) to 1.6x (128 px) faster, the layout another 1.35x (interleaved
-    medians). Not for training (no BatchNorm, no DropBlock), and a snapshot: later changes to
-    ``model`` do not reach it."""
+    logits equal ``model.eval()``'s up to float rounding (about 1e-5). On one core it runs
+    1.3-1.45x faster than the eval model at 64 and 128 px, most of it from the layout
+    (interleaved medians, ``experiments/saunet_speed.py``). Not for training (no BatchNorm, no
+    DropBlock), and a snapshot: later changes to ``model`` do not reach it."""
     net = copy.deepcopy(model).eval()
     net.enc = nn.ModuleList([_folded(b) for b in net.enc])
     net.dec = nn.ModuleList([_folded(b) for b in net.dec])
