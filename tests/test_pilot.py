@@ -12,7 +12,7 @@ from vp3d.methods import Briefing
 from vp3d.pilot import Pilot, PilotParams
 from vp3d.strategy import BackwardForward
 from vp3d.tip_filter import FilterParams
-from vp3d.tip_search import predict_tip_px
+from vp3d.tip_search import entry_direction_px, predict_tip_px
 
 
 class TruthMask:
@@ -96,3 +96,33 @@ def test_forward_prediction_covers_every_branch_at_a_fork(phantom):
     assert np.linalg.norm(ahead[0] - cam.project(first[None])[0]) < 1.0
     assert len(predict_tip_px(tree, tree.points_mm, before, target, -10.0, cam)) == 1
     assert predict_tip_px(tree, tree.points_mm, before, target, 0.0, cam) == []
+
+
+def test_predictions_are_anchored_at_the_tracked_tip(phantom):
+    """The wire rides off the centerline (on the vessel wall): the predicted pixels keep the
+    last tip's offset from its node's projection."""
+    world = make_world(phantom, 1, 0, "kinematic")
+    tree, cam = phantom.tree, world.camera
+    target = int(tree.nearest_node(phantom.target_mm("left_renal")))
+    node = int(tree.path(tree.root, target)[20])
+    plain = predict_tip_px(tree, tree.points_mm, node, target, 10.0, cam)
+    anchor = cam.project(tree.points_mm[node][None])[0] + (7.0, -3.0)
+    shifted = predict_tip_px(tree, tree.points_mm, node, target, 10.0, cam, anchor_px=anchor)
+    assert len(shifted) == len(plain)
+    assert all(np.allclose(s - p, (7.0, -3.0)) for s, p in zip(shifted, plain))
+
+
+def test_the_entry_direction_points_down_the_aorta_in_the_ap_view(phantom):
+    """From the renal level the way to the femoral entry is down the image (v grows)."""
+    world = make_world(phantom, 1, 0, "kinematic")
+    tree, cam = phantom.tree, world.camera
+    target = int(tree.nearest_node(phantom.target_mm("left_renal")))
+    route = tree.path(tree.root, target)
+    fork = int([n for n in route if n in set(tree.bifurcations.tolist())][-1])
+    node = int(tree.parents[tree.parents[fork]])      # in the aorta, just below the renal ostium
+    d = entry_direction_px(tree, tree.points_mm, node, cam)
+    behind = tree.path(node, tree.root)
+    expect = cam.project(tree.points_mm[behind[min(len(behind) - 1, 8)]][None])[0] - \
+        cam.project(tree.points_mm[node][None])[0]
+    assert d is not None and np.linalg.norm(d) == pytest.approx(1.0) and d[1] > 0
+    assert float(np.dot(d, expect / np.linalg.norm(expect))) > 0.9

@@ -33,7 +33,7 @@ from vp3d.registration import register
 from vp3d.registration.params import RegistrationParams
 from vp3d.strategy import Observation, Strategy
 from vp3d.tip_filter import FilterParams, TipFilter
-from vp3d.tip_search import SearchParams, TipSearch, predict_tip_px
+from vp3d.tip_search import SearchParams, TipSearch, entry_direction_px, predict_tip_px
 
 __all__ = ["PilotParams", "Pilot"]
 
@@ -164,6 +164,7 @@ class Pilot:
         self._lost = 0
         self._loop = 0
         self._predicted_px: list[np.ndarray] = []   # where the last command should take the tip
+        self._toward_entry: np.ndarray | None = None   # the wire's shaft from there, in the image
         self._last_translate_mm = 0.0
         self._sent_mm = 0.0      # the last command's translation (0 before the first)
         self._moved_mm = 0.0     # translation sent since the last lifted tip
@@ -180,7 +181,7 @@ class Pilot:
         centres = list(self._predicted_px)
         if self.tracker.tip_px is not None:
             centres.append(self.tracker.tip_px)
-        estimate = self.search.find(image, centres, timer)
+        estimate = self.search.find(image, centres, timer, self._toward_entry)
         registration_ok = self._register(vessels, frame)
         timer.lap("registration")
         obs, estimated = self._observe(estimate.tip_px, frame, registration_ok)
@@ -189,6 +190,9 @@ class Pilot:
         self._sent_mm = float(command.translate_mm)
         self._moved_mm += self._sent_mm
         self._predicted_px = self._predict(command.translate_mm, frame)
+        self._toward_entry = (None if self._node is None else
+                              entry_direction_px(self.briefing.tree, self._registered_points(),
+                                                 self._node, frame.camera))
         timer.lap("strategy")
         self._loop += 1
         self.loop_log.append({"status": estimate.status, "registration_ok": registration_ok,
@@ -219,7 +223,8 @@ class Pilot:
             return []
         return predict_tip_px(self.briefing.tree, self._registered_points(), self._node,
                               self._target_node, translate_mm, frame.camera,
-                              self.params.search.max_predictions) or [self.tracker.tip_px]
+                              self.params.search.max_predictions,
+                              anchor_px=self.tracker.tip_px) or [self.tracker.tip_px]
 
     def _registered_points(self) -> np.ndarray:
         """The tree under the current registration (computed once per registration)."""

@@ -3,11 +3,15 @@
 The SA-UNet costs ~5 ms on a 64 px region of interest but ~0.2 s on a whole 512 x 512 frame on
 one core, so the loop segments small regions where the tip should be: the map predicts where
 the last command took it (:func:`predict_tip_px`: that far along the tree from the lifted node,
-one prediction per branch it may have taken at a fork), and the last tracked tip is the
-fallback. Only when the tip is in none of them does :class:`TipSearch` widen the search, to a
-wide region around the last tip and then the whole frame. A region's boundary counts as the
-image border for the endpoint analysis (a wire cut there is a proximal side, not a tip), and a
-tip found on it means the search was too narrow.
+one prediction per branch it may have taken at a fork, keeping the last tracked tip's offset
+from the centerline: the wire rides on the vessel wall), and the last tracked tip is the
+fallback. A region's boundary counts as the image border for the endpoint analysis (a wire cut
+there is a proximal side, not a tip), and a tip found on it means the search was too narrow:
+the wire goes on past that edge, and the tip is usually just beyond (the command moved it a
+little more or less than predicted), so a region is added there (``extend_rois``; of a piece
+that crosses the region, the side away from the entry, :func:`entry_direction_px`). Only when
+the tip is in none of these does :class:`TipSearch` widen the search, to a wide region around
+the last tip and then the whole frame.
 
 A tip found in a region is trusted only if its piece of wire leaves the region at one place
 (the shaft). A piece that leaves at two or more continues beyond the region on both sides: the
@@ -32,7 +36,7 @@ from vp3d.perception.guidewire import roi_box
 from vp3d.perception.tracking import TipEstimate, TipTracker
 from vp3d.tree import VesselTree
 
-__all__ = ["SearchParams", "TipSearch", "predict_tip_px", "wire_exits"]
+__all__ = ["SearchParams", "TipSearch", "entry_direction_px", "predict_tip_px", "wire_exits"]
 
 Box = tuple[int, int, int, int]
 
@@ -49,19 +53,23 @@ class SearchParams:
     lost (the small regions every loop); ``max_predictions``: at most this many predicted tip
     positions (one per branch the tip may take) get a region; ``follow_rois``: at most this many
     regions added to follow a wire that leaves the region of its found end at two or more
-    places (see the module docstring; 0: off)."""
+    places (see the module docstring; 0: off); ``extend_rois``: at most this many regions
+    added past an edge that cuts the wire short of its tip (see the module docstring; 0:
+    off)."""
 
     wide_roi_px: int = 128
     full_frame_every: int = 4
     max_predictions: int = 3
     follow_rois: int = 3
+    extend_rois: int = 2
 
     def __post_init__(self) -> None:
         if self.wide_roi_px % 8 or self.wide_roi_px < 0:
             raise ValueError("SearchParams.wide_roi_px must be a multiple of 8 (0: off)")
-        if self.full_frame_every < 1 or self.max_predictions < 1 or self.follow_rois < 0:
+        if (self.full_frame_every < 1 or self.max_predictions < 1 or self.follow_rois < 0
+                or self.extend_rois < 0):
             raise ValueError("SearchParams: need full_frame_every >= 1, max_predictions >= 1, "
-                             "follow_rois >= 0")
+                             "follow_rois >= 0, extend_rois >= 0")
 
 
 def _on_box_edge(uv, boxes: list[Box], shape: tuple[int, int], margin_px: float = 3.0) -> bool:
@@ -77,6 +85,52 @@ def _on_box_edge(uv, boxes: list[Box], shape: tuple[int, int], margin_px: float 
         if not any(near):
             return False
     return True
+
+
+def _beyond_edge(uv, boxes: list[Box], roi_px: int, shape: tuple[int, int]
+                 ) -> NDArray[np.float64]:
+    """The centre of a ``roi_px`` region past the box edges (not the image border) that ``uv``
+    lies on, overlapping them by a quarter of the region."""
+    h, w = shape
+    u, v = float(uv[0]), float(uv[1])
+    step = 0.75 * roi_px
+    du = dv = 0.0
+    for y0, x0, y1, x1 in boxes:
+        if not (x0 <= u < x1 and y0 <= v < y1):
+            continue
+        gaps = {(-1, 0): (u - x0, x0 > 0), (1, 0): (x1 - 1 - u, x1 < w),
+                (0, -1): (v - y0, y0 > 0), (0, 1): (y1 - 1 - v, y1 < h)}
+        (du, dv), _ = min(((d, g) for d, (g, inner) in gaps.items() if inner),
+                          key=lambda item: item[1], default=((0, 0), 0.0))
+        break
+    return np.array([u + du * (step - roi_px / 2), v + dv * (step - roi_px / 2)])
+
+
+def _distal_exit(mask, region, tip_px, toward_entry, shape: tuple[int, int]
+                 ) -> NDArray[np.float64]:
+    """Where to extend past a cut end ``tip_px``: of the places its piece leaves ``region``
+    inside the image, the one least far along the unit (u, v) ``toward_entry`` when the piece
+    leaves at two or more (the farthest is the shaft); ``tip_px`` itself otherwise."""
+    if toward_entry is None:
+        return np.asarray(tip_px, float)
+    h, w = shape
+    exits = [e for e in wire_exits(mask, region, tip_px)
+             if 3.0 <= e[0] <= w - 4.0 and 3.0 <= e[1] <= h - 4.0]
+    if len(exits) < 2:
+        return np.asarray(tip_px, float)
+    return min(exits, key=lambda e: float(np.dot(e, toward_entry)))
+
+
+def entry_direction_px(tree: VesselTree, points_mm: NDArray[np.float64], node: int,
+                       camera: Camera, back_mm: float = 8.0) -> NDArray[np.float64] | None:
+    """The unit image direction (u, v) from ``node`` toward the entry, over ``back_mm`` of
+    the registered tree ``points_mm`` (the way the wire's shaft leaves the tip); None where it
+    projects to a point."""
+    pts = points_mm[tree.path(node, tree.root)]
+    uv = camera.project(np.stack([pts[0], _along(pts, back_mm)]))
+    d = uv[1] - uv[0]
+    n = float(np.linalg.norm(d))
+    return d / n if np.isfinite(n) and n > 1.0 else None
 
 
 def _found(estimate: TipEstimate, boxes: list[Box], shape: tuple[int, int]) -> bool:
@@ -122,13 +176,16 @@ class TipSearch:
     def __init__(self, segmenter, tracker: TipTracker, params: SearchParams = SearchParams()):
         self.segmenter, self.tracker, self.params = segmenter, tracker, params
         self.full_frames = self.wide_frames = self.followed_frames = 0
+        self.extended_regions = 0
         self.stage = ""
         self._blind_loops = 0
 
     def find(self, image: NDArray[np.float32], centres: list[NDArray[np.float64]],
-             timer: _Laps) -> TipEstimate:
+             timer: _Laps, toward_entry=None) -> TipEstimate:
         """The tip in ``image``, searched around ``centres`` (predictions, most likely first,
-        then the last tip) one region at a time, then wider (see the module docstring)."""
+        then the last tip) one region at a time, then wider (see the module docstring);
+        ``toward_entry``: the unit image direction of the wire's shaft at the tip, which a
+        region's extension does not follow (None: extend at the tracked end)."""
         roi_px = getattr(self.segmenter, "roi_px", None)
         if not centres or roi_px is None:
             self.stage = "full"
@@ -154,6 +211,8 @@ class TipSearch:
             region[box[0]:box[2], box[1]:box[3]] = True
             estimate = self.tracker.update(mask, region, predicted_px=centres)
             timer.lap("tracking")
+            estimate = self._extend(image, mask, region, boxes, centres, before, estimate,
+                                    timer, toward_entry)
             if _found(estimate, boxes, image.shape):
                 return self._follow(image, mask, region, boxes, centres, before, estimate,
                                     timer)
@@ -196,6 +255,34 @@ class TipSearch:
         return estimate
 
 
+    def _extend(self, image, mask, region, boxes: list[Box], centres, before: TipTracker,
+                estimate: TipEstimate, timer: _Laps, toward_entry) -> TipEstimate:
+        """Extend the search past the region edge where the wire of a cut tracked end leaves:
+        the tip is usually just beyond (it moved a little more or less than predicted). Of a
+        piece that leaves at two or more places, the place farthest along ``toward_entry``
+        (the shaft, toward the entry) is not followed; the region beyond the next one
+        overlaps by a quarter. At most ``extend_rois`` regions; the estimate on the larger
+        mask (the given one if none is found)."""
+        roi_px = self.segmenter.roi_px
+        for _ in range(self.params.extend_rois):
+            if estimate.tip_px is None or _found(estimate, boxes, image.shape):
+                break
+            exit_px = _distal_exit(mask, region, estimate.tip_px, toward_entry, image.shape)
+            centre = _beyond_edge(exit_px, boxes, roi_px, image.shape)
+            box = roi_box(centre, roi_px, image.shape)
+            if box in boxes:
+                break
+            mask |= self.segmenter.segment(image, roi_center_px=centre)
+            boxes.append(box)
+            region[box[0]:box[2], box[1]:box[3]] = True
+            timer.lap("guidewire")
+            self.extended_regions += 1
+            self.stage = "extend"
+            self.tracker = copy.deepcopy(before)
+            estimate = self.tracker.update(mask, region, predicted_px=centres)
+            timer.lap("tracking")
+        return estimate
+
     def _follow(self, image, mask, region, boxes: list[Box], centres, before: TipTracker,
                 estimate: TipEstimate, timer: _Laps) -> TipEstimate:
         """Follow the wire of a found end that leaves its regions at two or more places (see
@@ -232,12 +319,13 @@ class TipSearch:
 
 def predict_tip_px(tree: VesselTree, points_mm: NDArray[np.float64], node: int,
                    target_node: int, translate_mm: float, camera: Camera,
-                   max_predictions: int = 3) -> list[NDArray[np.float64]]:
+                   max_predictions: int = 3, anchor_px=None) -> list[NDArray[np.float64]]:
     """Where the tip is expected after ``translate_mm`` from the lifted ``node``, most likely
     first: that far along the tree, on ``points_mm`` (the registered centerline), projected.
     Backward there is one way (toward the entry); forward, past a fork, the tip may take any
-    child, so every branch gets a prediction, the way to ``target_node`` first. Predictions
-    closer than 16 px to an earlier one are dropped. Empty for ``translate_mm`` 0 (the caller
+    child, so every branch gets a prediction, the way to ``target_node`` first. With
+    ``anchor_px`` (the last tracked tip), every prediction is shifted by its offset from the
+    projection of ``node``. Predictions closer than 16 px to an earlier one are dropped. Empty for ``translate_mm`` 0 (the caller
     looks where the tip was)."""
     if translate_mm == 0:
         return []
@@ -250,8 +338,10 @@ def predict_tip_px(tree: VesselTree, points_mm: NDArray[np.float64], node: int,
         branches, back = _forward_paths(tree, node, s)
         ends += [_along(points_mm[branch], s + back) for branch in branches]
     out: list[NDArray[np.float64]] = []
+    shift = 0.0 if anchor_px is None else np.asarray(anchor_px, float) - camera.project(
+        points_mm[node][None])[0]
     for point in ends:   # the route's own branch comes again among the branches: dropped here
-        uv = camera.project(point[None])[0]
+        uv = camera.project(point[None])[0] + shift
         if np.isfinite(uv).all() and all(np.linalg.norm(uv - o) > 16.0 for o in out):
             out.append(uv)
     return out[:max_predictions]

@@ -1,11 +1,13 @@
-"""The tip search follows a wire whose found end is mid-wire (a J tip folded over its shaft)."""
+"""The tip search follows a wire whose found end is mid-wire (a J tip folded over its shaft), and
+extends a region whose edge cuts the wire short of its tip."""
 
 import cv2
 import numpy as np
+import pytest
 
 from vp3d.perception.guidewire import roi_box
 from vp3d.perception.tracking import TipTracker, TrackerParams
-from vp3d.tip_search import SearchParams, TipSearch, wire_exits
+from vp3d.tip_search import SearchParams, TipSearch, _beyond_edge, _distal_exit, wire_exits
 
 
 class _Laps:
@@ -68,3 +70,46 @@ def test_the_search_follows_a_folded_wire_to_its_end():
         assert np.linalg.norm(estimate.tip_px - expected) < 6, (follow, estimate.tip_px)
         assert search.followed_frames == (1 if follow else 0)
         assert search.stage == ("follow" if follow else "roi0")
+
+
+def _straight_wire(tip_v: int = 150):
+    """A wire up from the bottom border at u = 256 to its end at row ``tip_v``."""
+    img = np.zeros((512, 512), np.uint8)
+    cv2.line(img, (256, 511), (256, tip_v), 1, 3)
+    return img.astype(bool)
+
+
+def test_a_tip_just_past_the_predicted_region_is_found_by_extending_it():
+    """The tip went 18 px farther than predicted: the region's top edge cuts the wire, and one
+    region beyond that edge (away from the entry, below) finds the end, without the wide or
+    whole-frame search."""
+    wire = _straight_wire(150)
+    image = np.zeros(wire.shape, np.float32)
+    for extend, stage in ((2, "extend"), (0, "full")):
+        seg = _BoxSegmenter(wire)
+        tracker = TipTracker(TrackerParams(gate_px=60.0, max_gate_px=150.0))
+        tracker.update(wire)
+        tracker.tip_px = np.array([256.0, 230.0])
+        search = TipSearch(seg, tracker, SearchParams(extend_rois=extend))
+        estimate = search.find(image, [np.array([256.0, 200.0])], _Laps(),
+                               toward_entry=np.array([0.0, 1.0]))
+        assert search.stage == stage
+        assert estimate.tip_px is not None and np.linalg.norm(estimate.tip_px - (256, 150)) < 4
+        if extend:
+            assert seg.calls == 2 and search.extended_regions == 1 and search.full_frames == 0
+
+
+def test_the_extension_leaves_the_shaft_alone():
+    """A region the wire crosses (cut at its top and bottom edges): of the two places it
+    leaves, the one away from the entry is extended, whichever end the tracker holds."""
+    wire = _straight_wire(100)
+    region = np.zeros_like(wire)
+    y0, x0, y1, x1 = roi_box((256, 200), 64, wire.shape)
+    region[y0:y1, x0:x1] = True
+    for held in ((256.0, y0), (256.0, y1 - 1)):
+        out = _distal_exit(wire & region, region, held, np.array([0.0, 1.0]), wire.shape)
+        assert abs(out[1] - y0) < 3, (held, out)
+        up = _beyond_edge(out, [(y0, x0, y1, x1)], 64, wire.shape)
+        assert up[1] == pytest.approx(y0 - 16, abs=3) and up[0] == pytest.approx(256, abs=1)
+    assert np.allclose(_distal_exit(wire & region, region, (256.0, y0), None, wire.shape),
+                       (256.0, y0))
