@@ -41,6 +41,7 @@ from vp3d.registration import register
 from vp3d.registration.synthetic import (
     curve_distance_px,
     densified_projection,
+    image_disagreement_px,
     make_case,
     reprojection_error_px,
 )
@@ -88,6 +89,8 @@ def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator)
                     row[f"{label}_curve_px"] = curve_distance_px(
                         case.camera, P, par, res.transform, res.displacements_mm, case)
                     row[f"{label}_converged"] = res.converged
+                    row[f"{label}_disagree_px"] = image_disagreement_px(
+                        case.camera, P, par, res.transform, res.displacements_mm, case)
                 rows.append(row)
     return rows
 
@@ -254,6 +257,12 @@ def main() -> None:
         f"{np.median(col(rigid, 'rigid_px')):.2f} / {np.median(col(rigid, 'rigid_curve_px')):.2f}")
     add("success: node error <= 1 px", _rate(col(rigid, "rigid_px") <= 1.0))
     add("success: curve error <= 1 px", _rate(col(rigid, "rigid_curve_px") <= 1.0))
+    missed = col(rigid, "rigid_px") > 1.0
+    same = missed & (col(rigid, "rigid_disagree_px") <= 1.0)
+    add("node failures that draw the true picture (both projected centerlines within 1 px of "
+        "each other, p99): unobservable in this view", f"{same.sum()}/{missed.sum()}")
+    add("success: node error <= 1 px, or the same picture as the true pose",
+        _rate(~missed | same))
     conv = col(rigid, "rigid_converged").astype(bool)
     bad = col(rigid, "rigid_curve_px") > 1.0
     add("curve failures flagged converged=False", f"{(bad & ~conv).sum()}/{bad.sum()}")

@@ -8,8 +8,10 @@ from vp3d.geometry import se3
 from vp3d.registration import RegistrationParams, register
 from vp3d.registration.nonrigid import _tangents
 from vp3d.registration.synthetic import (
+    Case,
     curve_distance_px,
     densified_projection,
+    image_disagreement_px,
     make_case,
     random_rigid,
     reprojection_error_px,
@@ -169,3 +171,29 @@ def test_bad_inputs_raise(setup):
         RegistrationParams(w_tangent=-1.0)
     res = register(P, par, np.zeros((0, 2)), cam)
     assert not res.converged
+
+
+def test_a_slide_along_a_straight_vessel_draws_the_same_picture(setup):
+    """A pose slid along a straight vessel that crosses the whole view has a node error but
+    draws the true picture (unobservable in one view); a sideways shift draws another."""
+    _, _, phantom = setup
+    cam = phantom.camera(phantom.task(2).view)
+    src = cam.source_mm
+    depth = float(cam.depth_mm(np.zeros((1, 3)))[0])
+    # A line through the rays of two pixels of row 256, reaching far past both image sides.
+    ends = src + 0.7 * depth * cam.rays(np.array([[50.0, 256.0], [460.0, 256.0]]))
+    along = (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0])
+    P = ends[0] + np.linspace(-400.0, 600.0, 501)[:, None] * along
+    par = np.arange(-1, len(P) - 1)
+    Z = np.zeros_like(P)
+    case = Case(camera=cam, points_px=np.zeros((0, 2)), T_true=np.eye(4),
+                displacements_true_mm=Z, visible_fraction=1.0)
+    side = np.cross(along, src - P[250])           # across the line and the viewing ray
+    side /= np.linalg.norm(side)
+    for shift, same in ((6.0 * along, True), (2.0 * side, False)):
+        T = np.eye(4)
+        T[:3, 3] = shift
+        node = reprojection_error_px(cam, P, T, Z, case)
+        disagree = image_disagreement_px(cam, P, par, T, Z, case)
+        assert node > 3.0
+        assert (disagree < 0.3) == same, (shift, node, disagree)

@@ -164,6 +164,7 @@ class Pilot:
         self._lost = 0
         self._loop = 0
         self._predicted_px: list[np.ndarray] = []   # where the last command should take the tip
+        self._centerline_px: list[np.ndarray] = []  # the same on the centerline (gate only)
         self._toward_entry: np.ndarray | None = None   # the wire's shaft from there, in the image
         self._last_translate_mm = 0.0
         self._sent_mm = 0.0      # the last command's translation (0 before the first)
@@ -181,7 +182,8 @@ class Pilot:
         centres = list(self._predicted_px)
         if self.tracker.tip_px is not None:
             centres.append(self.tracker.tip_px)
-        estimate = self.search.find(image, centres, timer, self._toward_entry)
+        estimate = self.search.find(image, centres, timer, self._toward_entry,
+                                    also_gate=self._centerline_px)
         registration_ok = self._register(vessels, frame)
         timer.lap("registration")
         obs, estimated = self._observe(estimate.tip_px, frame, registration_ok)
@@ -189,7 +191,7 @@ class Pilot:
         command = self._decide(obs)
         self._sent_mm = float(command.translate_mm)
         self._moved_mm += self._sent_mm
-        self._predicted_px = self._predict(command.translate_mm, frame)
+        self._predicted_px, self._centerline_px = self._predict(command.translate_mm, frame)
         self._toward_entry = (None if self._node is None else
                               entry_direction_px(self.briefing.tree, self._registered_points(),
                                                  self._node, frame.camera))
@@ -216,15 +218,19 @@ class Pilot:
     def wide_frames(self) -> int:
         return self.search.wide_frames
 
-    def _predict(self, translate_mm: float, frame: Frame) -> list[np.ndarray]:
-        """Where the tip should be after ``translate_mm`` (see :func:`predict_tip_px`); the
-        last tip when the command did not translate or nothing is known."""
+    def _predict(self, translate_mm: float, frame: Frame
+                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Where the tip should be after ``translate_mm`` (see :func:`predict_tip_px`): at the
+        last tip's offset from the centerline (searched first; the last tip when the command
+        did not translate or nothing is known), and on the centerline itself (gating only:
+        the offset does not hold where the tip has crossed the lumen or the lifted node is
+        wrong)."""
         if self._node is None or self.tracker.tip_px is None:
-            return []
-        return predict_tip_px(self.briefing.tree, self._registered_points(), self._node,
-                              self._target_node, translate_mm, frame.camera,
-                              self.params.search.max_predictions,
-                              anchor_px=self.tracker.tip_px) or [self.tracker.tip_px]
+            return [], []
+        args = (self.briefing.tree, self._registered_points(), self._node, self._target_node,
+                translate_mm, frame.camera, self.params.search.max_predictions)
+        anchored = predict_tip_px(*args, anchor_px=self.tracker.tip_px)
+        return anchored or [self.tracker.tip_px], predict_tip_px(*args)
 
     def _registered_points(self) -> np.ndarray:
         """The tree under the current registration (computed once per registration)."""

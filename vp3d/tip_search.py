@@ -181,11 +181,13 @@ class TipSearch:
         self._blind_loops = 0
 
     def find(self, image: NDArray[np.float32], centres: list[NDArray[np.float64]],
-             timer: _Laps, toward_entry=None) -> TipEstimate:
+             timer: _Laps, toward_entry=None, also_gate=()) -> TipEstimate:
         """The tip in ``image``, searched around ``centres`` (predictions, most likely first,
         then the last tip) one region at a time, then wider (see the module docstring);
         ``toward_entry``: the unit image direction of the wire's shaft at the tip, which a
-        region's extension does not follow (None: extend at the tracked end)."""
+        region's extension does not follow (None: extend at the tracked end); ``also_gate``:
+        more places where the tip may be, searched no region of their own but gating the
+        tracker as ``centres`` do (a tip near any of them is accepted)."""
         roi_px = getattr(self.segmenter, "roi_px", None)
         if not centres or roi_px is None:
             self.stage = "full"
@@ -195,6 +197,7 @@ class TipSearch:
             timer.lap("tracking")
             return estimate
         before = copy.deepcopy(self.tracker)
+        gate = [*centres, *also_gate]
         mask = np.zeros(image.shape, bool)
         region = np.zeros(image.shape, bool)
         boxes: list[Box] = []
@@ -209,12 +212,12 @@ class TipSearch:
             timer.lap("guidewire")
             boxes.append(box)
             region[box[0]:box[2], box[1]:box[3]] = True
-            estimate = self.tracker.update(mask, region, predicted_px=centres)
+            estimate = self.tracker.update(mask, region, predicted_px=gate)
             timer.lap("tracking")
-            estimate = self._extend(image, mask, region, boxes, centres, before, estimate,
+            estimate = self._extend(image, mask, region, boxes, gate, before, estimate,
                                     timer, toward_entry)
             if _found(estimate, boxes, image.shape):
-                return self._follow(image, mask, region, boxes, centres, before, estimate,
+                return self._follow(image, mask, region, boxes, gate, before, estimate,
                                     timer)
         if self._blind_loops > 0:
             # The whole frame showed no tip a moment ago (it has left the view): a miss,
@@ -239,7 +242,7 @@ class TipSearch:
             region = np.zeros(image.shape, bool)
             region[y0:y1, x0:x1] = True
             self.tracker = copy.deepcopy(before)
-            estimate = self.tracker.update(mask, region, predicted_px=centres)
+            estimate = self.tracker.update(mask, region, predicted_px=gate)
             timer.lap("tracking")
             self.wide_frames += 1
             if _found(estimate, [box], image.shape):
@@ -248,7 +251,7 @@ class TipSearch:
         self.tracker = before
         mask = self.segmenter.segment(image, roi_center_px=None)
         timer.lap("guidewire")
-        estimate = self.tracker.update(mask, predicted_px=centres)
+        estimate = self.tracker.update(mask, predicted_px=gate)
         timer.lap("tracking")
         self.full_frames += 1
         self._blind_loops = 0 if estimate.tip_px is not None else self.params.full_frame_every - 1
@@ -325,8 +328,8 @@ def predict_tip_px(tree: VesselTree, points_mm: NDArray[np.float64], node: int,
     Backward there is one way (toward the entry); forward, past a fork, the tip may take any
     child, so every branch gets a prediction, the way to ``target_node`` first. With
     ``anchor_px`` (the last tracked tip), every prediction is shifted by its offset from the
-    projection of ``node``. Predictions closer than 16 px to an earlier one are dropped. Empty for ``translate_mm`` 0 (the caller
-    looks where the tip was)."""
+    projection of ``node``. Predictions closer than 16 px to an earlier one are dropped. Empty
+    for ``translate_mm`` 0 (the caller looks where the tip was)."""
     if translate_mm == 0:
         return []
     s = abs(float(translate_mm))

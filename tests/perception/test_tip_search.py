@@ -113,3 +113,19 @@ def test_the_extension_leaves_the_shaft_alone():
         assert up[1] == pytest.approx(y0 - 16, abs=3) and up[0] == pytest.approx(256, abs=1)
     assert np.allclose(_distal_exit(wire & region, region, (256.0, y0), None, wire.shape),
                        (256.0, y0))
+
+
+def test_places_that_only_gate_let_the_tracker_accept_a_tip_there():
+    """A tip 110 px from every searched centre is outside the tracker's gate; a gating-only
+    place near it (the centerline prediction) lets the search accept it."""
+    wire = _straight_wire(150)
+    image = np.zeros(wire.shape, np.float32)
+    for also, found in (((), False), ((np.array([256.0, 170.0]),), True)):
+        tracker = TipTracker(TrackerParams(gate_px=60.0, max_gate_px=150.0))
+        tracker.update(wire)
+        tracker.tip_px = np.array([256.0, 260.0])
+        search = TipSearch(_BoxSegmenter(wire), tracker, SearchParams(extend_rois=0))
+        estimate = search.find(image, [np.array([256.0, 262.0])], _Laps(), also_gate=also)
+        assert search.stage == "full" and (estimate.tip_px is not None) == found
+        if found:
+            assert np.linalg.norm(estimate.tip_px - (256, 150)) < 4

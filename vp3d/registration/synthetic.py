@@ -16,7 +16,8 @@ from numpy.typing import NDArray
 from vp3d.geometry import Camera, se3
 
 __all__ = ["Case", "crop_camera", "densified_projection", "make_case", "random_rigid",
-           "curve_distance_px", "reprojection_error_px", "smooth_field"]
+           "curve_distance_px", "image_disagreement_px", "reprojection_error_px",
+           "smooth_field"]
 
 Arr = NDArray[np.float64]
 
@@ -161,3 +162,29 @@ def curve_distance_px(camera: Camera, points_mm: Arr, parents: NDArray[np.int64]
     est_uv = camera.project(se3.transform_points(transform, points_mm + displacements_mm))[m]
     d, _ = cKDTree(curve).query(np.where(np.isfinite(est_uv), est_uv, 1e9))
     return float(np.mean(np.minimum(d, 1e3)))
+
+
+def image_disagreement_px(camera: Camera, points_mm: Arr, parents: NDArray[np.int64],
+                          transform: Arr, displacements_mm: Arr, case: Case,
+                          percentile: float = 99.0) -> float:
+    """How far the estimated and the true projected centerlines (densified to 0.2 px, inside
+    ``camera``'s image) lie from each other: the ``percentile`` of the distances from each to
+    the other, both ways. Where this is within the 2D noise while
+    :func:`reprojection_error_px` is not, the two poses draw the same picture: the error is a
+    motion along the vessels seen (a rotation or slide that maps the visible curves onto
+    themselves) that no method can observe in this view."""
+    from scipy.spatial import cKDTree
+
+    w, h = camera.size_px
+
+    def curve(T: Arr, r: Arr) -> Arr:
+        q = densified_projection(se3.transform_points(T, points_mm + r), parents, camera,
+                                 spacing_px=0.2)
+        return q[(q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < w) & (q[:, 1] < h)]
+
+    est = curve(transform, displacements_mm)
+    true = curve(case.T_true, case.displacements_true_mm)
+    if len(est) == 0 or len(true) == 0:
+        return float("inf")
+    d = np.concatenate([cKDTree(true).query(est)[0], cKDTree(est).query(true)[0]])
+    return float(np.percentile(d, percentile))
