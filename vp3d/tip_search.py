@@ -93,7 +93,6 @@ def _beyond_edge(uv, boxes: list[Box], roi_px: int, shape: tuple[int, int]
     lies on, overlapping them by a quarter of the region."""
     h, w = shape
     u, v = float(uv[0]), float(uv[1])
-    step = 0.75 * roi_px
     du = dv = 0.0
     for y0, x0, y1, x1 in boxes:
         if not (x0 <= u < x1 and y0 <= v < y1):
@@ -103,7 +102,7 @@ def _beyond_edge(uv, boxes: list[Box], roi_px: int, shape: tuple[int, int]
         (du, dv), _ = min(((d, g) for d, (g, inner) in gaps.items() if inner),
                           key=lambda item: item[1], default=((0, 0), 0.0))
         break
-    return np.array([u + du * (step - roi_px / 2), v + dv * (step - roi_px / 2)])
+    return np.array([u + du * roi_px / 4, v + dv * roi_px / 4])
 
 
 def _distal_exit(mask, region, tip_px, toward_entry, shape: tuple[int, int]
@@ -257,15 +256,14 @@ class TipSearch:
         self._blind_loops = 0 if estimate.tip_px is not None else self.params.full_frame_every - 1
         return estimate
 
-
     def _extend(self, image, mask, region, boxes: list[Box], centres, before: TipTracker,
                 estimate: TipEstimate, timer: _Laps, toward_entry) -> TipEstimate:
         """Extend the search past the region edge where the wire of a cut tracked end leaves:
         the tip is usually just beyond (it moved a little more or less than predicted). Of a
         piece that leaves at two or more places, the place farthest along ``toward_entry``
-        (the shaft, toward the entry) is not followed; the region beyond the next one
-        overlaps by a quarter. At most ``extend_rois`` regions; the estimate on the larger
-        mask (the given one if none is found)."""
+        (the shaft, toward the entry) is not followed. Each added region overlaps the edge's
+        region by a quarter; at most ``extend_rois`` of them. Returns the estimate on the larger
+        mask, or the given one if no region was added."""
         roi_px = self.segmenter.roi_px
         for _ in range(self.params.extend_rois):
             if estimate.tip_px is None or _found(estimate, boxes, image.shape):
