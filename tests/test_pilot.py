@@ -99,17 +99,21 @@ def test_forward_prediction_covers_every_branch_at_a_fork(phantom):
 
 
 def test_predictions_are_anchored_at_the_tracked_tip(phantom):
-    """The wire rides off the centerline (on the vessel wall): the predicted pixels keep the
-    last tip's offset from its node's projection."""
+    """The wire rides off the centerline (on the vessel wall): the searched predictions keep
+    the last tip's offset from its node's projection; the centerline ones come beside them."""
     world = make_world(phantom, 1, 0, "kinematic")
     tree, cam = phantom.tree, world.camera
+    pilot = Pilot(BackwardForward(), seed=0, segmenter=NoWire())
+    pilot.reset(_briefing(phantom, 1, cam))
     target = int(tree.nearest_node(phantom.target_mm("left_renal")))
     node = int(tree.path(tree.root, target)[20])
+    pilot._node = node
+    pilot.tracker.tip_px = cam.project(tree.points_mm[node][None])[0] + (7.0, -3.0)
+    searched, centerline = pilot._predict(10.0, world.frame())
     plain = predict_tip_px(tree, tree.points_mm, node, target, 10.0, cam)
-    anchor = cam.project(tree.points_mm[node][None])[0] + (7.0, -3.0)
-    shifted = predict_tip_px(tree, tree.points_mm, node, target, 10.0, cam, anchor_px=anchor)
-    assert len(shifted) == len(plain)
-    assert all(np.allclose(s - p, (7.0, -3.0)) for s, p in zip(shifted, plain))
+    assert len(plain) >= 1 and len(searched) == len(centerline) == len(plain)
+    assert all(np.allclose(c, p) for c, p in zip(centerline, plain))
+    assert all(np.allclose(s - p, (7.0, -3.0)) for s, p in zip(searched, plain))
 
 
 def test_the_entry_direction_points_down_the_aorta_in_the_ap_view(phantom):

@@ -227,10 +227,12 @@ class Pilot:
         wrong)."""
         if self._node is None or self.tracker.tip_px is None:
             return [], []
-        args = (self.briefing.tree, self._registered_points(), self._node, self._target_node,
-                translate_mm, frame.camera, self.params.search.max_predictions)
-        anchored = predict_tip_px(*args, anchor_px=self.tracker.tip_px)
-        return anchored or [self.tracker.tip_px], predict_tip_px(*args)
+        points = self._registered_points()
+        centerline = predict_tip_px(self.briefing.tree, points, self._node, self._target_node,
+                                    translate_mm, frame.camera,
+                                    self.params.search.max_predictions)
+        offset = self.tracker.tip_px - frame.camera.project(points[self._node][None])[0]
+        return [uv + offset for uv in centerline] or [self.tracker.tip_px], centerline
 
     def _registered_points(self) -> np.ndarray:
         """The tree under the current registration (computed once per registration)."""

@@ -320,14 +320,13 @@ class TipSearch:
 
 def predict_tip_px(tree: VesselTree, points_mm: NDArray[np.float64], node: int,
                    target_node: int, translate_mm: float, camera: Camera,
-                   max_predictions: int = 3, anchor_px=None) -> list[NDArray[np.float64]]:
+                   max_predictions: int = 3) -> list[NDArray[np.float64]]:
     """Where the tip is expected after ``translate_mm`` from the lifted ``node``, most likely
     first: that far along the tree, on ``points_mm`` (the registered centerline), projected.
     Backward there is one way (toward the entry); forward, past a fork, the tip may take any
-    child, so every branch gets a prediction, the way to ``target_node`` first. With
-    ``anchor_px`` (the last tracked tip), every prediction is shifted by its offset from the
-    projection of ``node``. Predictions closer than 16 px to an earlier one are dropped. Empty
-    for ``translate_mm`` 0 (the caller looks where the tip was)."""
+    child, so every branch gets a prediction, the way to ``target_node`` first. Predictions
+    closer than 16 px to an earlier one are dropped. Empty for ``translate_mm`` 0 (the caller
+    looks where the tip was)."""
     if translate_mm == 0:
         return []
     s = abs(float(translate_mm))
@@ -339,10 +338,8 @@ def predict_tip_px(tree: VesselTree, points_mm: NDArray[np.float64], node: int,
         branches, back = _forward_paths(tree, node, s)
         ends += [_along(points_mm[branch], s + back) for branch in branches]
     out: list[NDArray[np.float64]] = []
-    shift = 0.0 if anchor_px is None else np.asarray(anchor_px, float) - camera.project(
-        points_mm[node][None])[0]
     for point in ends:   # the route's own branch comes again among the branches: dropped here
-        uv = camera.project(point[None])[0] + shift
+        uv = camera.project(point[None])[0]
         if np.isfinite(uv).all() and all(np.linalg.norm(uv - o) > 16.0 for o in out):
             out.append(uv)
     return out[:max_predictions]
