@@ -98,6 +98,27 @@ def test_forward_prediction_covers_every_branch_at_a_fork(phantom):
     assert predict_tip_px(tree, tree.points_mm, before, target, 0.0, cam) == []
 
 
+def test_a_push_past_the_fork_is_never_predicted_back_to_it(phantom):
+    """Lifted 15 mm up the aorta past the left renal fork, the route to the renal climbs back
+    down to the fork; a push moves the tip away from the entry, so no forward prediction lies
+    behind the tip (toward the fork), and the one up the aorta is there."""
+    world = make_world(phantom, 1, 0, "kinematic")
+    tree, cam = phantom.tree, world.camera
+    target = int(tree.nearest_node(phantom.target_mm("left_renal")))
+    route = tree.path(tree.root, target)
+    fork = int([n for n in route if n in set(tree.bifurcations.tolist())][-1])
+    up = [int(c) for c in tree.children(fork) if int(c) not in set(route.tolist())][0]
+    node, walked = up, 0.0
+    while walked < 15.0 and len(tree.children(node)):
+        child = int(tree.children(node)[0])
+        walked += float(np.linalg.norm(tree.points_mm[child] - tree.points_mm[node]))
+        node = child
+    here = cam.project(tree.points_mm[node][None])[0]
+    back = cam.project(tree.points_mm[fork][None])[0] - here
+    ahead = predict_tip_px(tree, tree.points_mm, node, target, 10.0, cam)
+    assert ahead and all(float(np.dot(a - here, back)) < 0 for a in ahead)
+
+
 def test_predictions_are_anchored_at_the_tracked_tip(phantom):
     """The wire rides off the centerline (on the vessel wall): the searched predictions keep
     the last tip's offset from its node's projection; the centerline ones come beside them."""

@@ -39,6 +39,9 @@ from vp3d.tree import VesselTree
 __all__ = ["SearchParams", "TipSearch", "entry_direction_px", "predict_tip_px", "wire_exits"]
 
 Box = tuple[int, int, int, int]
+# How far the lifted node may lie past a fork the tip has not reached (mm): forward
+# predictions start this far behind it.
+_SLACK_MM = 5.0
 
 
 class _Laps(Protocol):
@@ -55,17 +58,21 @@ class SearchParams:
     regions added to follow a wire that leaves the region of its found end at two or more
     places (see the module docstring; 0: off); ``extend_rois``: at most this many regions
     added past an edge that cuts the wire short of its tip (see the module docstring; 0:
-    off)."""
+    off), each ``extend_roi_px`` square (0: the segmenter's ROI; smaller is cheaper, and the
+    tip is usually just past the edge)."""
 
     wide_roi_px: int = 128
     full_frame_every: int = 4
     max_predictions: int = 3
     follow_rois: int = 3
     extend_rois: int = 2
+    extend_roi_px: int = 48
 
     def __post_init__(self) -> None:
         if self.wide_roi_px % 8 or self.wide_roi_px < 0:
             raise ValueError("SearchParams.wide_roi_px must be a multiple of 8 (0: off)")
+        if self.extend_roi_px % 8 or 0 < self.extend_roi_px < 16 or self.extend_roi_px < 0:
+            raise ValueError("SearchParams.extend_roi_px must be 0 or a multiple of 8, >= 16")
         if (self.full_frame_every < 1 or self.max_predictions < 1 or self.follow_rois < 0
                 or self.extend_rois < 0):
             raise ValueError("SearchParams: need full_frame_every >= 1, max_predictions >= 1, "
@@ -231,12 +238,9 @@ class TipSearch:
         if wide and hasattr(self.segmenter, "probability"):
             # The tip went elsewhere than predicted (a jump): a wide region around the last
             # tip, a fraction of the whole frame's cost.
-            box = roi_box(centres[-1], wide, image.shape)
             self.stage = "wide"
+            mask, box = self._segment_box(image, centres[-1], wide)
             y0, x0, y1, x1 = box
-            mask = np.zeros(image.shape, bool)
-            mask[y0:y1, x0:x1] = (self.segmenter.probability(image[y0:y1, x0:x1])
-                                  > self.segmenter.threshold)
             timer.lap("guidewire")
             region = np.zeros(image.shape, bool)
             region[y0:y1, x0:x1] = True
@@ -264,16 +268,18 @@ class TipSearch:
         (the shaft, toward the entry) is not followed. Each added region overlaps the edge's
         region by a quarter; at most ``extend_rois`` of them. Returns the estimate on the larger
         mask, or the given one if no region was added."""
-        roi_px = self.segmenter.roi_px
+        size = self.params.extend_roi_px
+        if not size or not hasattr(self.segmenter, "probability"):
+            size = self.segmenter.roi_px
         for _ in range(self.params.extend_rois):
             if estimate.tip_px is None or _found(estimate, boxes, image.shape):
                 break
             exit_px = _distal_exit(mask, region, estimate.tip_px, toward_entry, image.shape)
-            centre = _beyond_edge(exit_px, boxes, roi_px, image.shape)
-            box = roi_box(centre, roi_px, image.shape)
-            if box in boxes:
+            centre = _beyond_edge(exit_px, boxes, size, image.shape)
+            if roi_box(centre, size, image.shape) in boxes:
                 break
-            mask |= self.segmenter.segment(image, roi_center_px=centre)
+            added, box = self._segment_box(image, centre, size)
+            mask |= added
             boxes.append(box)
             region[box[0]:box[2], box[1]:box[3]] = True
             timer.lap("guidewire")
@@ -283,6 +289,18 @@ class TipSearch:
             estimate = self.tracker.update(mask, region, predicted_px=centres)
             timer.lap("tracking")
         return estimate
+
+    def _segment_box(self, image, centre, size_px: int) -> tuple[NDArray[np.bool_], Box]:
+        """The wire mask of the ``size_px`` square about ``centre`` (the segmenter's own
+        ``segment`` at its ROI size, else its ``probability`` on the crop), and the box."""
+        if size_px == self.segmenter.roi_px:
+            return (self.segmenter.segment(image, roi_center_px=centre),
+                    roi_box(centre, size_px, image.shape))
+        box = y0, x0, y1, x1 = roi_box(centre, size_px, image.shape)
+        mask = np.zeros(image.shape, bool)
+        mask[y0:y1, x0:x1] = (self.segmenter.probability(image[y0:y1, x0:x1])
+                              > self.segmenter.threshold)
+        return mask, box
 
     def _follow(self, image, mask, region, boxes: list[Box], centres, before: TipTracker,
                 estimate: TipEstimate, timer: _Laps) -> TipEstimate:
@@ -324,9 +342,11 @@ def predict_tip_px(tree: VesselTree, points_mm: NDArray[np.float64], node: int,
     """Where the tip is expected after ``translate_mm`` from the lifted ``node``, most likely
     first: that far along the tree, on ``points_mm`` (the registered centerline), projected.
     Backward there is one way (toward the entry); forward, past a fork, the tip may take any
-    child, so every branch gets a prediction, the way to ``target_node`` first. Predictions
-    closer than 16 px to an earlier one are dropped. Empty for ``translate_mm`` 0 (the caller
-    looks where the tip was)."""
+    child, so every branch gets a prediction, the way to ``target_node`` first, unless that
+    way climbs toward the entry for more than ``_SLACK_MM`` (the tip lies past the fork to the
+    target: a push moves it away from the entry, never back to the fork). Predictions closer
+    than 16 px to an earlier one are dropped. Empty for ``translate_mm`` 0 (the caller looks
+    where the tip was)."""
     if translate_mm == 0:
         return []
     s = abs(float(translate_mm))
@@ -334,7 +354,8 @@ def predict_tip_px(tree: VesselTree, points_mm: NDArray[np.float64], node: int,
         ends = [_along(points_mm[tree.path(node, tree.root)], s)]
     else:
         route = tree.path(node, target_node)
-        ends = [_along(points_mm[route], s)] if len(route) > 1 else []
+        ends = ([_along(points_mm[route], s)]
+                if len(route) > 1 and _climb_mm(tree, route) <= _SLACK_MM else [])
         branches, back = _forward_paths(tree, node, s)
         ends += [_along(points_mm[branch], s + back) for branch in branches]
     out: list[NDArray[np.float64]] = []
@@ -354,7 +375,15 @@ def _along(pts: NDArray[np.float64], s_mm: float) -> NDArray[np.float64]:
     return np.array([np.interp(s, arc, pts[:, k]) for k in range(3)])
 
 
-def _forward_paths(tree: VesselTree, node: int, s_mm: float, slack_mm: float = 5.0
+def _climb_mm(tree: VesselTree, path: NDArray[np.int64]) -> float:
+    """Tree length (mm) of the steps of ``path`` that go toward the root."""
+    pts, parents = tree.points_mm, tree.parents
+    a, b = path[:-1], path[1:]
+    up = parents[a] == b
+    return float(np.linalg.norm(pts[a[up]] - pts[b[up]], axis=1).sum())
+
+
+def _forward_paths(tree: VesselTree, node: int, s_mm: float, slack_mm: float = _SLACK_MM
                    ) -> tuple[list[NDArray[np.int64]], float]:
     """Node paths away from the entry, one per branch reached within ``s_mm`` of tree length
     from ``node`` (a leaf nearer ends its path), all starting about ``slack_mm`` behind it (the

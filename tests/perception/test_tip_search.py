@@ -129,3 +129,34 @@ def test_places_that_only_gate_let_the_tracker_accept_a_tip_there():
         assert search.stage == "full" and (estimate.tip_px is not None) == found
         if found:
             assert np.linalg.norm(estimate.tip_px - (256, 150)) < 4
+
+
+class _CropSegmenter(_BoxSegmenter):
+    """Also segments a crop by its intensity (the image is the wire), recording crop sizes."""
+
+    threshold = 0.5
+
+    def __init__(self, wire):
+        super().__init__(wire)
+        self.crops = []
+
+    def probability(self, crop):
+        self.crops.append(crop.shape)
+        return crop.astype(np.float32)
+
+
+def test_the_extension_region_is_the_smaller_extend_roi_px():
+    """With a segmenter that segments any crop, each extension is an ``extend_roi_px`` square
+    (cheaper than the ROI), and still finds the tip 18 px past the predicted region."""
+    wire = _straight_wire(150)
+    seg = _CropSegmenter(wire)
+    tracker = TipTracker(TrackerParams(gate_px=60.0, max_gate_px=150.0))
+    tracker.update(wire)
+    tracker.tip_px = np.array([256.0, 230.0])
+    search = TipSearch(seg, tracker, SearchParams(extend_roi_px=48))
+    estimate = search.find(wire.astype(np.float32), [np.array([256.0, 200.0])], _Laps(),
+                           toward_entry=np.array([0.0, 1.0]))
+    assert search.stage == "extend" and seg.crops == [(48, 48)]
+    assert estimate.tip_px is not None and np.linalg.norm(estimate.tip_px - (256, 150)) < 4
+    with pytest.raises(ValueError):
+        SearchParams(extend_roi_px=20)

@@ -216,8 +216,8 @@ class _Graph:
         src_a, dst_a, wt_a = np.concatenate(src), np.concatenate(dst), np.concatenate(wt)
         deg = np.bincount(src_a, minlength=n) + np.bincount(dst_a, minlength=n)
         self.ends = np.flatnonzero(deg == 1)
-        g = coo_matrix((wt_a, (src_a, dst_a)), shape=(n, n)).tocsr()
-        _, piece = connected_components(g, directed=False)
+        # The pieces of the 8-neighbour graph are the skeleton's 8-connected components.
+        piece = cv2.connectedComponents(skel.astype(np.uint8), connectivity=8)[1][rr, cc]
         e = self.ends
         if len(e) > 1 and bridge_px > 0:
             d = np.hypot(rr[e, None] - rr[None, e], cc[e, None] - cc[None, e])

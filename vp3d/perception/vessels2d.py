@@ -29,6 +29,7 @@ The guidewire is dark too and lies in the lumen: where it is dark enough it is l
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -84,14 +85,23 @@ class VesselParams:
                 raise ValueError(f"VesselParams.{name} must be >= 0")
 
 
-@dataclass(frozen=True, eq=False)
 class VesselSegmentation:
     """``mask`` bool (H, W) of the projected lumen; ``centerline_px`` (M, 2) float (col, row)
-    full-frame pixels; ``confidence`` (M,) in [0, 1], one per centerline point."""
+    full-frame pixels; ``confidence`` (M,) in [0, 1], one per centerline point.
 
-    mask: NDArray[np.bool_]
-    centerline_px: NDArray[np.float64]
-    confidence: NDArray[np.float64]
+    ``mask`` may be given as a callable that makes it: it is then made on first access (the
+    control loop needs only the centerline, and the full-frame upsampling costs ~0.3 ms)."""
+
+    def __init__(self, mask: NDArray[np.bool_] | Callable[[], NDArray[np.bool_]],
+                 centerline_px: NDArray[np.float64], confidence: NDArray[np.float64]):
+        self._mask = mask
+        self.centerline_px, self.confidence = centerline_px, confidence
+
+    @property
+    def mask(self) -> NDArray[np.bool_]:
+        if callable(self._mask):
+            self._mask = self._mask()
+        return self._mask
 
 
 def _check_image(image: np.ndarray) -> NDArray[np.float32]:
@@ -235,9 +245,9 @@ def segment_vessels(image: np.ndarray, params: VesselParams = VesselParams()) ->
         view[box] = np.minimum(view[box], cut - 1.0)
     if not small.any():
         return _empty((H, W))
-    mask = cv2.resize(score, (W, H), interpolation=cv2.INTER_LINEAR) > cut
     pts, conf = _centerline(small, score, cut, (H, W), params)
-    return VesselSegmentation(mask, pts, conf)
+    return VesselSegmentation(
+        lambda: cv2.resize(score, (W, H), interpolation=cv2.INTER_LINEAR) > cut, pts, conf)
 
 
 def _centerline(small: np.ndarray, score: np.ndarray, cut: float, full: tuple[int, int],

@@ -23,7 +23,8 @@ the projection) still converges slowly; hence the tight stopping tolerances.
 
 Speed: the data term uses the nodes subsampled to about ``data_spacing_mm`` (the tree has ~1 mm
 spacing), only those in view, and the 2D points merged on a grid of about ℓ/2 px while ℓ is
-wide; Δ(i) comes from one k-d tree query per iteration. A cold start first scores rotation
+wide; Δ(i) comes from one grid query per iteration (the per-point sums are compiled,
+:mod:`vp3d.registration.kernels`). A cold start first scores rotation
 hypotheses x all image shifts by FFT (:mod:`vp3d.registration.search`) and refines the best
 few to ``select_sigma_px``, keeping the best by a two-sided score; a warm start after a large
 motion takes one FFT shift. The solver is :mod:`vp3d.registration.solver`.

@@ -9,6 +9,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from vp3d.geometry import Camera, se3
+from vp3d.registration.kernels import neighbours, point_terms, rigid_system, trial_energy
 from vp3d.registration.nonrigid import Deformation
 from vp3d.registration.params import RegistrationParams, RegistrationResult
 from vp3d.registration.search import ShiftSearch, rotation_hypotheses
@@ -24,9 +25,10 @@ class _Targets:
     def __init__(self, q: Arr, w: Arr, fine_cell_px: float):
         self.q, self.w = q, w
         self.fine = fine_cell_px
-        self._levels: dict[float, tuple[cKDTree, Arr, Arr]] = {}
+        self._levels: dict[float, tuple[Arr, Arr]] = {}
 
-    def level(self, sigma_px: float) -> tuple[cKDTree, Arr, Arr]:
+    def level(self, sigma_px: float) -> tuple[Arr, Arr]:
+        """The points and weights merged on a grid of about ``sigma_px / 2``."""
         cell = max(self.fine, float(2 ** np.floor(np.log2(max(sigma_px, 1.0) / 2.0))))
         if cell not in self._levels:
             if cell <= 0:
@@ -38,23 +40,8 @@ class _Targets:
                 w = np.bincount(inv, weights=self.w)
                 q = np.stack([np.bincount(inv, weights=self.w * self.q[:, k]) for k in (0, 1)],
                              axis=1) / np.maximum(w, 1e-12)[:, None]
-            self._levels[cell] = (cKDTree(q), q, w)
+            self._levels[cell] = (q, w)
         return self._levels[cell]
-
-
-def _sqrt_psd2(hxx: Arr, hxy: Arr, hyy: Arr, floor: Arr) -> Arr:
-    """``S`` (n, 2, 2) with ``S^T S`` = the symmetric 2 x 2 matrices [[hxx, hxy], [hxy, hyy]]
-    with their eigenvalues raised to at least ``floor`` (closed form, vectorised)."""
-    tr, det_half = 0.5 * (hxx + hyy), np.sqrt((0.5 * (hxx - hyy)) ** 2 + hxy**2)
-    l1, l2 = tr + det_half, tr - det_half
-    theta = 0.5 * np.arctan2(2.0 * hxy, hxx - hyy)      # eigenvector of l1: (cos, sin)
-    ct, st = np.cos(theta), np.sin(theta)
-    s1 = np.sqrt(np.maximum(l1, floor))
-    s2 = np.sqrt(np.maximum(l2, floor))
-    S = np.empty((len(hxx), 2, 2))
-    S[:, 0, 0], S[:, 0, 1] = s1 * ct, s1 * st
-    S[:, 1, 0], S[:, 1, 1] = -s2 * st, s2 * ct
-    return S
 
 
 def _log(M: Arr) -> Arr:
@@ -182,16 +169,6 @@ class Solver:
         d_cam = np.linalg.solve(self.K2, shift_px) * float(np.median(X[front, 2]))
         return se3.from_rt(np.eye(3), self.RA.T @ np.array([d_cam[0], d_cam[1], 0.0])) @ T
 
-    def kernel_sum(self, T: Arr, dc: Arr | None, sigma: float) -> float:
-        uv, view = self.project(T, self.rd(dc))
-        kd, qs, ws = self.targets.level(sigma)
-        idx = np.flatnonzero(view)
-        k = min(self.prm.max_neighbours, len(qs))
-        dist, nb = kd.query(uv[idx], k=k, distance_upper_bound=self.prm.truncate_sigmas * sigma)
-        ok = nb < len(qs)
-        return float((np.where(ok, ws[np.where(ok, nb, 0)], 0.0)
-                      * np.exp(-np.where(ok, dist, 0.0) ** 2 / (2 * sigma**2))).sum())
-
     def anneal(self, T: Arr, dc: Arr | None, sigma: float, sigma_stop: float, lam1: float,
                max_it: int, T0: Arr | None = None, stop_at_floor: bool = False,
                rigid_only: bool = False) -> tuple[Arr, Arr | None, int, float, bool]:
@@ -206,7 +183,6 @@ class Solver:
         in_stage, it, done = 0, 0, False
         z, X = self.cam_points(T, self.rd(dc))
         uv, view = self._uv(X)
-        fx, fy, sk = self.K2[0, 0], self.K2[1, 1], self.K2[0, 1]
         for it in range(1, max_it + 1):  # noqa: B007 (it is reported)
             lam = lam1
             at_floor = sigma <= sigma_stop * (1 + 1e-9)
@@ -223,18 +199,12 @@ class Solver:
             idx = stage_idx[X[stage_idx, 2] > 1e-6]
             if len(idx) < 3:
                 break
-            kd, qs, ws = self.targets.level(sigma)
-            k = min(prm.max_neighbours, len(qs))
-            dist, nb = kd.query(uv[idx], k=k, distance_upper_bound=prm.truncate_sigmas * sigma,
-                                workers=1)
-            dist, nb = dist.reshape(len(idx), k), nb.reshape(len(idx), k)
-            ok = nb < len(qs)
-            nbc = np.where(ok, nb, 0)
-            wq = np.where(ok, ws[nbc], 0.0)
-            a = wq * np.exp(-np.where(ok, dist, 0.0) ** 2 / (2 * sigma**2))
-            Ai = a.sum(axis=1)
-            keep = Ai > 0
-            idx, a, nbc, wq, Ai = idx[keep], a[keep], nbc[keep], wq[keep], Ai[keep]
+            qs, ws = self.targets.level(sigma)
+            dist, nb = neighbours(uv, idx, qs, prm.truncate_sigmas * sigma,
+                                  min(prm.max_neighbours, len(qs)))
+            keep, mass, bi, Sq, P = point_terms(uv, X, idx, dist, nb, qs, ws, sigma,
+                                                prm.curvature_floor, self.K2, self.RA)
+            idx, nb = idx[keep], nb[keep]
             n = len(idx)
             if n < 3:
                 break
@@ -242,46 +212,16 @@ class Solver:
             if use_nr and self.act is None:
                 self._activate(view)
                 dc = np.zeros((len(self.act), 3))
-            qn = qs[nbc]
-            e = uv[idx, None, :] - qn                                    # (n, k, 2)
-            eu, ev = e[:, :, 0], e[:, :, 1]
-            bi = np.stack([(a * eu).sum(1), (a * ev).sum(1)], axis=1)
-            s2 = 1.0 / sigma**2
-            hxx = Ai - (a * eu * eu).sum(1) * s2
-            hyy = Ai - (a * ev * ev).sum(1) * s2
-            hxy = -(a * eu * ev).sum(1) * s2
-            Sq = _sqrt_psd2(hxx, hxy, hyy, prm.curvature_floor * Ai)     # (n, 2, 2)
-            Xi = X[idx]
-            iz = 1.0 / Xi[:, 2]
-            xu, xv = Xi[:, 0] * iz, Xi[:, 1] * iz
-            Pc = np.zeros((n, 2, 3))                                     # d uv / d X
-            Pc[:, 0, 0] = fx * iz
-            Pc[:, 0, 1] = sk * iz
-            Pc[:, 0, 2] = -(fx * xu + sk * xv) * iz
-            Pc[:, 1, 1] = fy * iz
-            Pc[:, 1, 2] = -fy * xv * iz
-            P = Pc @ self.RA                                             # d uv / d z (CT)
-            c = z[idx].mean(axis=0)
-            zc = z[idx] - c
-            Jrot = np.empty((n, 2, 3))                                   # P.(w x zc)
-            Jrot[:, :, 0] = zc[:, None, 1] * P[:, :, 2] - zc[:, None, 2] * P[:, :, 1]
-            Jrot[:, :, 1] = zc[:, None, 2] * P[:, :, 0] - zc[:, None, 0] * P[:, :, 2]
-            Jrot[:, :, 2] = zc[:, None, 0] * P[:, :, 1] - zc[:, None, 1] * P[:, :, 0]
-            J = [P, Jrot]
             if use_nr:
-                Jr = P @ T[:3, :3]                                       # (n, 2, 3)
-                J.append((Jr[:, :, :, None] * self.Bd[idx][:, None, None, :])
-                         .reshape(n, 2, -1))
-            Jn = np.concatenate(J, axis=2)                               # (n, 2, m)
-            Jw = (Sq @ Jn).reshape(2 * n, -1)
-            Hd = Jw.T @ Jw
-            g = Jn.reshape(2 * n, -1).T @ bi.reshape(-1)
+                Hd, g, c = self._joint_system(T, idx, z, Sq, bi, P)
+            else:
+                Hd, g, c = rigid_system(Sq, bi, P, z[idx])
             Cm = se3.from_rt(np.eye(3), c)
             Cm_inv = se3.from_rt(np.eye(3), -c)
             xi0 = _log(Cm_inv @ T @ T0_inv @ Cm)                         # E_init = ||xi0+d||^2
             Hd[:6, :6] += 2 * lam * np.eye(6)
             g[:6] += 2 * lam * xi0
-            f_cur = -sigma**2 * float(a.sum()) + lam * float(xi0 @ xi0)
+            f_cur = -sigma**2 * mass + lam * float(xi0 @ xi0)
             if use_nr:
                 dvec = dc.T.reshape(-1)
                 Hd[6:, 6:] += 2 * prm.lambda_reg * self.Rc
@@ -290,26 +230,27 @@ class Solver:
             diag = np.diag(Hd).copy()
             eye = np.eye(len(g))
             step, gain = 0.0, 0.0
-            pts, rdi = self.pd[idx], self.rd0[idx]
+            base = self.pd[idx] + self.rd0[idx]
+            uv_idx = uv[idx]
             for _ in range(6):
                 x = -np.linalg.solve(Hd + (mu * diag + 1e-9) * eye, g)
                 T_new = Cm @ se3.exp(x[:6]) @ Cm_inv @ T
                 dc_new = dc
-                rd_i = rdi
+                pts_i = base
                 if use_nr:
                     dc_new = dc + x[6:].reshape(3, -1).T
-                    rd_i = rdi + self.Bd[idx] @ dc_new
-                X_i = ((pts + rd_i) @ T_new[:3, :3].T + T_new[:3, 3]) @ self.RA.T + self.tA
-                uv_i = (X_i[:, :2] / X_i[:, 2:3]) @ self.K2.T + self.kc
-                dd = ((uv_i[:, None, :] - qn) ** 2).sum(axis=2)
-                f_new = -sigma**2 * float((wq * np.exp(-dd * (0.5 * s2))).sum())
+                    pts_i = base + self.Bd[idx] @ dc_new
+                kernel, front, moved = trial_energy(pts_i, T_new[:3, :3], T_new[:3, 3],
+                                                    self.RA, self.tA, self.K2, self.kc,
+                                                    uv_idx, nb, qs, ws, sigma)
+                f_new = -sigma**2 * kernel
                 xi_new = _log(Cm_inv @ T_new @ T0_inv @ Cm)
                 f_new += lam * float(xi_new @ xi_new)
                 if use_nr:
                     f_new += prm.lambda_reg * self._reg_energy(dc_new.T.reshape(-1))
-                if f_new <= f_cur + 1e-12 * abs(f_cur) and np.all(X_i[:, 2] > 1e-6):
+                if f_new <= f_cur + 1e-12 * abs(f_cur) and front:
                     mu = max(mu / 10.0, 1e-9)
-                    step = float(np.sqrt(((uv_i - uv[idx]) ** 2).sum(axis=1).mean()))
+                    step = float(moved)
                     gain = (f_cur - f_new) / max(abs(f_cur), 1e-12)
                     T, dc = T_new, dc_new
                     z, X = self.cam_points(T, self.rd(dc))
@@ -330,6 +271,24 @@ class Solver:
                 # every few iterations lets the pose drift along the weak depth.
                 sigma, in_stage = max(sigma / 2.0, sigma_stop), 0
         return T, dc, it, sigma, done
+
+    def _joint_system(self, T: Arr, idx: NDArray[np.int64], z: Arr, Sq: Arr, bi: Arr, P: Arr
+                      ) -> tuple[Arr, Arr, Arr]:
+        """The Gauss-Newton system of the rigid parameters and the active control-point
+        displacements together (:func:`~vp3d.registration.kernels.rigid_system` plus the
+        columns ``P R B``), with the centroid of the points ``idx``."""
+        n = len(idx)
+        c = z[idx].mean(axis=0)
+        zc = z[idx] - c
+        Jrot = np.empty((n, 2, 3))                                       # P.(w x zc)
+        Jrot[:, :, 0] = zc[:, None, 1] * P[:, :, 2] - zc[:, None, 2] * P[:, :, 1]
+        Jrot[:, :, 1] = zc[:, None, 2] * P[:, :, 0] - zc[:, None, 0] * P[:, :, 2]
+        Jrot[:, :, 2] = zc[:, None, 0] * P[:, :, 1] - zc[:, None, 1] * P[:, :, 0]
+        Jr = P @ T[:3, :3]                                               # (n, 2, 3)
+        Jn = np.concatenate([P, Jrot, (Jr[:, :, :, None] * self.Bd[idx][:, None, None, :])
+                             .reshape(n, 2, -1)], axis=2)                # (n, 2, m)
+        Jw = (Sq @ Jn).reshape(2 * n, -1)
+        return Jw.T @ Jw, Jn.reshape(2 * n, -1).T @ bi.reshape(-1), c
 
     def _activate(self, view: NDArray[np.bool_]) -> None:
         """The control points that carry the nodes in view become unknowns."""
