@@ -84,7 +84,7 @@ def test_the_compiled_rigid_system_equals_its_numpy_formulation():
     H, g, c = rigid_system(S, b, P, z[idx[keep]])
     r_idx, r_mass, r_b, r_Hm, r_H, r_g, r_c = _reference(uv, X, z, idx, dist, nb, qs, ws, sigma,
                                                    0.001, K2, RA)
-    assert np.array_equal(idx[keep], r_idx) and 0 < len(keep) < len(idx) + 1
+    assert len(keep) > 3 and np.array_equal(idx[keep], r_idx)
     assert mass == pytest.approx(r_mass, rel=1e-12)
     assert np.allclose(b, r_b, rtol=1e-10, atol=1e-12)
     assert np.allclose(S.transpose(0, 2, 1) @ S, r_Hm, rtol=1e-9, atol=1e-12)

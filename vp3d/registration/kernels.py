@@ -99,6 +99,7 @@ def rigid_system(S, b, P, zk):
     H = np.zeros((6, 6))
     g = np.zeros(6)
     J = np.empty((2, 6))
+    row = np.empty(6)
     for i in range(n):
         z0, z1, z2 = zk[i, 0] - c[0], zk[i, 1] - c[1], zk[i, 2] - c[2]
         for r in range(2):
@@ -112,7 +113,6 @@ def rigid_system(S, b, P, zk):
         for r in range(2):
             w0 = S[i, r, 0]
             w1 = S[i, r, 1]
-            row = np.empty(6)
             for col in range(6):
                 row[col] = w0 * J[0, col] + w1 * J[1, col]
             for a in range(6):
