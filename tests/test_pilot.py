@@ -2,6 +2,8 @@
 fake world (with the renderer's wire mask standing in for the SA-UNet, so the test does not
 depend on the trained weights)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -151,3 +153,46 @@ def test_the_entry_direction_points_down_the_aorta_in_the_ap_view(phantom):
         cam.project(tree.points_mm[node][None])[0]
     assert d is not None and np.linalg.norm(d) == pytest.approx(1.0) and d[1] > 0
     assert float(np.dot(d, expect / np.linalg.norm(expect))) > 0.9
+
+
+def test_the_pilot_reads_the_tip_direction_from_physics_frames(phantom):
+    """vp3d-plus's pilot estimates where the angled tip points (across the viewing ray) from
+    the rendered wire; against the simulator's true direction, seen the same way."""
+    from vp3d.cli.harness import operator_click
+    from vp3d.strategy import VP3DPlus
+
+    seen: list = []
+
+    class Spy(VP3DPlus):
+        def step(self, obs):
+            seen.append((obs.tip_direction, obs.view_direction, world.tip_direction.copy()))
+            return super().step(obs)
+
+    world = make_world(phantom, 1, 0, "sim")
+    try:
+        advance_into_view(world, phantom, phantom.task(1).target, HarnessConfig())
+        pilot = Pilot(Spy(), seed=0, segmenter=TruthMask(world))
+        briefing = _briefing(phantom, 1, world.camera)
+        pilot.reset(dataclasses.replace(briefing, click_tip=operator_click(world)))
+        for _ in range(12):
+            action = pilot.act(world.frame())
+            world.command(action.translate_mm, action.rotate_deg)
+    finally:
+        world.close()
+    errors = []
+    for estimate, ray, truth in seen:
+        assert ray is not None and np.linalg.norm(ray) == pytest.approx(1.0)
+        if estimate is None:
+            continue
+        assert abs(float(estimate @ ray)) < 1e-6          # only what the image shows
+        across = truth - (truth @ ray) * ray
+        errors.append(np.degrees(np.arccos(np.clip(estimate @ across / np.linalg.norm(across),
+                                                   -1, 1))))
+    assert len(errors) >= 6 and np.median(errors) < 20.0
+
+
+def test_only_the_vp3d_plus_pilot_estimates_the_tip_direction():
+    from vp3d.cli.registry import make_method
+
+    assert make_method("vp3d", 0).params.tip_bend is None     # Algorithm 1 never reads it
+    assert make_method("vp3d-plus", 0).params.tip_bend is not None

@@ -122,6 +122,18 @@ def test_aim_with_an_estimated_tip_direction(tree):
     assert s.step(at(tree, 50, tip_direction=[0, 1, 1])).rotate_deg == 0.0   # no fork near
 
 
+def test_no_aim_where_the_routes_side_lies_along_the_viewing_ray(tree):
+    # The route's child leaves to +x. Seen along y, that side shows: the aim is as without a
+    # view. Seen along x, or within 30 degrees of it (the side shows across the ray by less
+    # than aim_min_seen = 0.5), a single frame cannot aim it: no roll.
+    for view, roll in (([0, 1, 0], -90.0), ([1, 0, 0], 0.0), ([1, 0, 0.5], 0.0),
+                       ([1, 0, 0.7], -90.0)):
+        s = started(tree)
+        s.step(at(tree, 50))
+        cmd = s.step(at(tree, 97, tip_direction=[0, 1, 1], view_direction=view))
+        assert cmd.rule == "L13 forward" and cmd.rotate_deg == pytest.approx(roll)
+
+
 def test_backward_phase_backs_past_the_common_ancestor_in_one_command(tree):
     s = started(tree, PlusParams(base=BackwardForwardParams(w_th=0)))
     s.step(at(tree, 50))

@@ -27,6 +27,7 @@ import numpy as np
 from vp3d.interfaces import Frame
 from vp3d.lifting import LiftingParams, along_ambiguity_mm, lift_tip
 from vp3d.methods import Action, Briefing
+from vp3d.perception.tip_bend import BendParams, viewing_ray, visible_tip_direction
 from vp3d.perception.tracking import TipTracker, TrackerParams
 from vp3d.perception.vessels2d import VesselParams, segment_vessels
 from vp3d.registration import register
@@ -60,7 +61,9 @@ class PilotParams:
     (:func:`~vp3d.lifting.along_ambiguity_mm` of the registered vessel ``reach_axis_mm``
     behind the target; half the paper's 5 mm r_th). Where the view foreshortens the vessel
     more, one frame cannot place the tip at the target (the right subclavian in LAO 60: about
-    10 mm), so the pilot does not claim and the operator confirms arrival."""
+    10 mm), so the pilot does not claim and the operator confirms arrival;
+    ``tip_bend``: how the pilot reads where the angled tip points from the image
+    (:attr:`Observation.tip_direction`, which vp3d-plus aims with before a fork; None: never)."""
 
     nonrigid: bool = False
     max_travel_mm: float = 25.0
@@ -80,6 +83,7 @@ class PilotParams:
     tip_filter: FilterParams | None = FilterParams()
     max_reach_ambiguity_mm: float = 2.5
     reach_axis_mm: float = 5.0
+    tip_bend: BendParams | None = BendParams()
 
     def __post_init__(self) -> None:
         if not (self.max_travel_mm > 0 and self.lost_retreat_mm >= 0 and self.lost_hold >= 0
@@ -288,8 +292,35 @@ class Pilot:
         ok = registration_ok or self._diverged > self.params.diverged_hold
         obs = Observation(tip_node=lifted.node, tip_mm=tip, tip_found=True,
                           registration_ok=ok, tip_history_mm=history,
+                          tip_direction=self._tip_direction(tip_px, frame, lifted),
+                          view_direction=self._view_direction(frame.camera, lifted),
                           reach_visible=self._reach_visible(frame))
         return obs, tuple(float(x) for x in tip)
+
+    def _tip_direction(self, tip_px, frame: Frame, lifted) -> np.ndarray | None:
+        """Where the angled tip points, where the image shows it (tree frame; see
+        :func:`vp3d.perception.tip_bend.visible_tip_direction`), else None."""
+        mask = self.search.mask
+        if self.params.tip_bend is None or mask is None:
+            return None
+        behind = _axis_behind(self.briefing.tree, lifted.node, self.params.tip_bend.axis_mm)
+        if behind is None:
+            return None
+        pts = self.briefing.tree.points_mm
+        return visible_tip_direction(mask, tip_px, frame.camera, lifted,
+                                     pts[lifted.node] - pts[behind], self._rotation(),
+                                     self.params.tip_bend)
+
+    def _view_direction(self, camera, lifted) -> np.ndarray | None:
+        """The viewing ray at the tip (tree frame), with the tip's direction (None without)."""
+        if self.params.tip_bend is None:
+            return None
+        return viewing_ray(camera, lifted.tip_registered_mm, self._rotation())
+
+    def _rotation(self) -> np.ndarray | None:
+        """The registration's rotation (registered frame = R @ tree frame), None before one."""
+        return (None if self._registration is None
+                else np.asarray(self._registration.transform)[:3, :3])
 
     def _reach_visible(self, frame: Frame) -> bool:
         """Whether this view can show the tip at the target (see ``max_reach_ambiguity_mm``)."""

@@ -177,13 +177,15 @@ class TipSearch:
     """The tip search of one episode over ``tracker`` (its state is the track), segmenting
     with ``segmenter`` (``segment(image, roi_center_px)``, and ``probability(image)`` plus
     ``threshold`` for the wide region; ``roi_px`` None: whole frames only). Counts the wide
-    and whole-frame searches; ``stage`` names the last search that ran."""
+    and whole-frame searches; ``stage`` names the last search that ran; ``mask`` is the wire
+    mask the last estimate came from (None when no search ran)."""
 
     def __init__(self, segmenter, tracker: TipTracker, params: SearchParams = SearchParams()):
         self.segmenter, self.tracker, self.params = segmenter, tracker, params
         self.full_frames = self.wide_frames = self.followed_frames = 0
         self.extended_regions = 0
         self.stage = ""
+        self.mask: NDArray[np.bool_] | None = None
         self._blind_loops = 0
 
     def find(self, image: NDArray[np.float32], centres: list[NDArray[np.float64]],
@@ -201,6 +203,7 @@ class TipSearch:
             timer.lap("guidewire")
             estimate = self.tracker.update(mask)
             timer.lap("tracking")
+            self.mask = mask
             return estimate
         before = copy.deepcopy(self.tracker)
         gate = [*centres, *also_gate]
@@ -223,6 +226,7 @@ class TipSearch:
             estimate = self._extend(image, mask, region, boxes, gate, before, estimate,
                                     timer, toward_entry)
             if _found(estimate, boxes, image.shape):
+                self.mask = mask   # _extend and _follow add to it in place
                 return self._follow(image, mask, region, boxes, gate, before, estimate,
                                     timer)
         if self._blind_loops > 0:
@@ -233,6 +237,7 @@ class TipSearch:
             self.tracker = before
             estimate = self.tracker.update(np.zeros(image.shape, bool))
             timer.lap("tracking")
+            self.mask = None
             return estimate
         wide = self.params.wide_roi_px
         if wide and hasattr(self.segmenter, "probability"):
@@ -249,6 +254,7 @@ class TipSearch:
             timer.lap("tracking")
             self.wide_frames += 1
             if _found(estimate, [box], image.shape):
+                self.mask = mask
                 return estimate
         self.stage = "full"
         self.tracker = before
@@ -258,6 +264,7 @@ class TipSearch:
         timer.lap("tracking")
         self.full_frames += 1
         self._blind_loops = 0 if estimate.tip_px is not None else self.params.full_frame_every - 1
+        self.mask = mask
         return estimate
 
     def _extend(self, image, mask, region, boxes: list[Box], centres, before: TipTracker,

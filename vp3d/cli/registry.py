@@ -74,9 +74,12 @@ def pilot_strategy(name: str):
 def make_method(name: str, seed: int) -> Method:
     """A fresh method for one episode."""
     if name in PILOTS:
-        from vp3d.pilot import Pilot
+        from vp3d.pilot import Pilot, PilotParams
 
-        return Pilot(pilot_strategy(name), seed=seed, name=name, segmenter=_segmenter())
+        # Algorithm 1 never reads the tip's direction, so its pilot does not estimate it.
+        params = PilotParams() if name == "vp3d-plus" else PilotParams(tip_bend=None)
+        return Pilot(pilot_strategy(name), seed=seed, name=name, segmenter=_segmenter(),
+                     params=params)
     if name in BASELINES:
         return _baseline_factory(name)(seed)
     method = load_factory(name)(seed)

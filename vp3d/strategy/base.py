@@ -42,11 +42,13 @@ class Observation:
     the 2D endpoint was not found this frame; ``registration_ok``: False when the 3D-2D
     registration did not converge (the lifted tip is then not trusted); ``tip_history_mm``:
     (K, 3) earlier estimates, oldest first (may be empty); ``tip_direction``: optional unit
-    vector, the estimated direction the angled tip points to (e.g. the skeleton's distal
-    segment lifted onto the vessel), None when unknown; ``reach_visible``: False when this
-    view cannot show the tip at the target (the vessel there is so foreshortened that a tip
-    anywhere across its lumen may lie several mm along it): the strategy then never claims
-    arrival (the operator confirms it).
+    vector, the estimated direction the angled tip points to (e.g. the wire's distal end in
+    the image, lifted: then without its component along the viewing ray), None when unknown;
+    ``view_direction``: optional unit vector, the viewing ray at the tip (source to tip): the
+    one direction a single frame cannot resolve, None when unknown; ``reach_visible``: False
+    when this view cannot show the tip at the target (the vessel there is so foreshortened
+    that a tip anywhere across its lumen may lie several mm along it): the strategy then never
+    claims arrival (the operator confirms it).
 
     When ``usable`` is False, ``tip_node`` and ``tip_mm`` are ignored (build one with
     :meth:`lost`).
@@ -58,6 +60,7 @@ class Observation:
     registration_ok: bool = True
     tip_history_mm: FloatArray | None = None
     tip_direction: FloatArray | None = None
+    view_direction: FloatArray | None = None
     reach_visible: bool = True
 
     def __post_init__(self) -> None:
@@ -67,14 +70,15 @@ class Observation:
             self.tip_history_mm, dtype=np.float64).reshape(-1, 3)
         hist.setflags(write=False)
         object.__setattr__(self, "tip_history_mm", hist)
-        if self.tip_direction is not None:
-            d = _vec3(self.tip_direction, "tip_direction")
-            norm = float(np.linalg.norm(d))
-            if norm < 1e-9:
-                raise ValueError("Observation.tip_direction must not be zero")
-            d = d / norm
-            d.setflags(write=False)
-            object.__setattr__(self, "tip_direction", d)
+        for name in ("tip_direction", "view_direction"):
+            if getattr(self, name) is not None:
+                d = _vec3(getattr(self, name), name)
+                norm = float(np.linalg.norm(d))
+                if norm < 1e-9:
+                    raise ValueError(f"Observation.{name} must not be zero")
+                d = d / norm
+                d.setflags(write=False)
+                object.__setattr__(self, name, d)
 
     @property
     def usable(self) -> bool:

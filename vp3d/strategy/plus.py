@@ -27,7 +27,14 @@ truth) and changes only how far and how much each rule moves:
   tip's bend the roll is the only knob, and the commanded roll is known to the pilot.
 * **Aim before a fork, when the pilot estimates the tip's direction** (L13, L14 with
   ``Observation.tip_direction``): roll by the signed angle, about the vessel axis, between the
-  tip's bend and the side where the route's child leaves (away from the other children).
+  tip's bend and the side where the route's child leaves (away from the other children). The
+  pilot reads the bend from the image (:mod:`vp3d.perception.tip_bend`), which shows only its
+  part across the viewing ray; so with ``Observation.view_direction`` known, a fork whose
+  route side lies within 30 degrees of the ray (``aim_min_seen``) is not aimed. Why: the
+  roll search of L15 finds the side by trial, one wrong-branch excursion per try; one look
+  at the tip before the fork saves those (traced on task 4, where the reverse-angle superior
+  mesenteric took vp3d-plus up to 119 loops), and aiming at a side the view cannot show
+  cost loops (task 5, where the left subclavian leaves the arch along the RAO 45 ray).
 * **Backward phase only when needed** (L4/L5). When the path from the tip does not climb (the
   tip is already proximal to the target's branch) there is nothing to back out of: L4 answers
   "off path" at once. When it climbs, L5 backs up to ``approach_mm`` past the common ancestor in
@@ -64,9 +71,10 @@ class PlusParams:
     a real wire); ``min_step_mm``: shortest; ``approach_mm``: stop this far before a fork (and
     before/after it when backing out); ``probe_mm``: how far past a fork to cross it (more than
     M's tolerance needs to tell a wrong branch); ``aim_tol_deg``: do not roll when the estimated
-    bend is this close to the wanted side; ``look_ahead_mm``: the route's child direction is
-    measured this far past the fork; ``enter_step_mm``: longest advance within ``enter_mm``
-    past a fork into a side branch (the paper's mean c)."""
+    bend is this close to the wanted side; ``aim_min_seen``: aim only where the wanted side
+    shows across the viewing ray by at least this fraction; ``look_ahead_mm``: the route's
+    child direction is measured this far past the fork; ``enter_step_mm``: longest advance
+    within ``enter_mm`` past a fork into a side branch (the paper's mean c)."""
 
     base: BackwardForwardParams = field(default_factory=BackwardForwardParams)
     max_step_mm: float = 20.0
@@ -74,13 +82,14 @@ class PlusParams:
     approach_mm: float = 3.0
     probe_mm: float = 5.0
     aim_tol_deg: float = 30.0
+    aim_min_seen: float = 0.5
     look_ahead_mm: float = 8.0
     enter_mm: float = 20.0
     enter_step_mm: float = 10.0
 
     def __post_init__(self) -> None:
         for name in ("max_step_mm", "min_step_mm", "approach_mm", "probe_mm", "aim_tol_deg",
-                     "look_ahead_mm", "enter_mm", "enter_step_mm"):
+                     "aim_min_seen", "look_ahead_mm", "enter_mm", "enter_step_mm"):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
                 raise ValueError(f"PlusParams.{name} must be finite and > 0, got {value}")
@@ -238,6 +247,13 @@ class VP3DPlus(BackwardForward):
         tip_side = obs.tip_direction - float(np.dot(obs.tip_direction, axis)) * axis
         if np.linalg.norm(want_side) < 1e-6 or np.linalg.norm(tip_side) < 1e-6:
             return 0.0
+        ray = obs.view_direction
+        if ray is not None:
+            # The tip's bend is seen only across the ray: aim only where the route's side
+            # shows across it too (a side along the ray is where the estimate is blind).
+            seen = want_side - float(np.dot(want_side, ray)) * ray
+            if np.linalg.norm(seen) < p.aim_min_seen * np.linalg.norm(want_side):
+                return 0.0
         angle = math.degrees(math.atan2(float(np.dot(np.cross(tip_side, want_side), axis)),
                                         float(np.dot(tip_side, want_side))))
         return 0.0 if abs(angle) <= p.aim_tol_deg else angle
