@@ -117,19 +117,21 @@ def preop_map(phantom: Phantom, method: str) -> VesselTree:
     path = root / f"preop-map-{key}.json"
     if path.exists():
         data = json.loads(path.read_text())
-        mapped = VesselTree.from_arrays(np.array(data["points_mm"]), np.array(data["parents"]),
-                                        np.array(data["radii_mm"]))
     else:
         from vp3d.perception.mapping import map_cta
         from vp3d.phantoms.cta import synthetic_cta
 
         volume, affine = synthetic_cta(tree, seed=0)
         mapped = map_cta(volume, affine, phantom.entry.point_mm)
+        data = {"points_mm": mapped.points_mm.round(4).tolist(),
+                "parents": mapped.parents.tolist(), "radii_mm": mapped.radii_mm.round(4).tolist()}
         root.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"points_mm": mapped.points_mm.round(4).tolist(),
-                                   "parents": mapped.parents.tolist(),
-                                   "radii_mm": mapped.radii_mm.round(4).tolist()}))
+        tmp.write_text(json.dumps(data))
         tmp.replace(path)
+    # The map as stored, also on the run that stores it: a cold cache must not give other
+    # records than a warm one.
+    mapped = VesselTree.from_arrays(np.array(data["points_mm"]), np.array(data["parents"]),
+                                    np.array(data["radii_mm"]))
     _MAPS[key] = mapped
     return mapped
