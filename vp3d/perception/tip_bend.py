@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -26,7 +27,7 @@ __all__ = ["BendParams", "distal_direction_px", "lift_direction", "viewing_ray",
            "visible_tip_direction"]
 
 
-class _Lifted:   # what visible_tip_direction reads of a vp3d.lifting.Lifted
+class _Lifted(Protocol):   # what visible_tip_direction reads of a vp3d.lifting.Lifted
     tip_registered_mm: NDArray[np.float64]
 
 
