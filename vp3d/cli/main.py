@@ -8,7 +8,6 @@ stays fast.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -52,17 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _one_blas_thread() -> None:
-    """One OpenBLAS thread unless the user set a number. The loop's linear algebra is many
-    small solves on one core; a pool of two only adds hand-offs between them (``vp3d perf`` on
-    2 cores: warm registration 9.6 ms with OpenBLAS's default threads, 6.4 ms with one, the
-    same poses). It must be set before numpy loads, which the commands' imports do."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code."""
-    _one_blas_thread()
     try:
         args = build_parser().parse_args(argv)
         return int(args.run(args) or 0)
