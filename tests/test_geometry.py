@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.linalg import expm
@@ -447,3 +449,13 @@ def test_carm_view_json_round_trip() -> None:
         np.testing.assert_array_equal(again.camera().world_to_cam, view.camera().world_to_cam)
     assert _view(size_px=(640, 480)).to_json()["size_px"] == [640, 480]
     assert _view().to_json()["size_px"] == 512
+
+
+def test_the_source_in_ct_coordinates_maps_to_the_world_source():
+    ct_to_world = np.eye(4)
+    ct_to_world[:3, :3] = carm_rotation(20.0, -10.0)
+    ct_to_world[:3, 3] = [5.0, -7.0, 30.0]
+    camera = dataclasses.replace(Camera.from_carm(1100.0, 800.0, 0.4, 64, 30.0, 0.0),
+                                 ct_to_world=ct_to_world)
+    back = ct_to_world[:3, :3] @ camera.source_ct_mm + ct_to_world[:3, 3]
+    assert back == pytest.approx(camera.source_mm)

@@ -277,7 +277,7 @@ def _onto_ray(camera: Camera, tip_px: NDArray[np.float64], point: NDArray[np.flo
     """``point`` (CT frame) moved perpendicular to the viewing ray through ``tip_px`` onto
     the ray, by at most ``radius_mm``."""
     to_ct = np.linalg.inv(camera.ct_to_world)
-    src = to_ct[:3, :3] @ camera.source_mm + to_ct[:3, 3]
+    src = camera.source_ct_mm
     ray = to_ct[:3, :3] @ camera.rays(tip_px[None])[0]
     rel = point - src
     foot = src + (rel @ ray) * ray

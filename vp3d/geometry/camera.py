@@ -103,6 +103,12 @@ class Camera:
         """The X-ray source position in world coordinates (3,)."""
         return se3.inverse(self.world_to_image)[:3, 3]
 
+    @property
+    def source_ct_mm(self) -> Mat:
+        """The X-ray source position in CT coordinates (3,)."""
+        to_ct = np.linalg.inv(self.ct_to_world)
+        return to_ct[:3, :3] @ self.source_mm + to_ct[:3, 3]
+
     def rays(self, pixels: ArrayLike) -> Mat:
         """Unit directions (N, 3) in world coordinates from the source through pixels (N, 2)."""
         uv = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)

@@ -83,16 +83,11 @@ def distal_direction_px(mask: NDArray[np.bool_], tip_px: ArrayLike, *, near_px: 
     return vec / norm if norm > 1e-9 else None
 
 
-def _source_ct(camera: Camera) -> NDArray[np.float64]:
-    to_ct = np.linalg.inv(camera.ct_to_world)
-    return to_ct[:3, :3] @ camera.source_mm + to_ct[:3, 3]
-
-
 def viewing_ray(camera: Camera, tip_registered_mm: ArrayLike,
                 registration_rotation: ArrayLike | None = None) -> NDArray[np.float64]:
     """The unit viewing ray (source to tip) at ``tip_registered_mm`` (registered CT frame),
     rotated back into the tree's frame by ``registration_rotation`` (identity when None)."""
-    ray = np.asarray(tip_registered_mm, np.float64) - _source_ct(camera)
+    ray = np.asarray(tip_registered_mm, np.float64) - camera.source_ct_mm
     if registration_rotation is not None:
         ray = np.asarray(registration_rotation, np.float64).T @ ray
     return ray / float(np.linalg.norm(ray))
@@ -110,7 +105,7 @@ def lift_direction(camera: Camera, tip_px: ArrayLike, direction_px: ArrayLike,
     tip = np.asarray(tip_px, np.float64).reshape(2)
     d = np.asarray(direction_px, np.float64).reshape(2)
     to_ct = np.linalg.inv(camera.ct_to_world)
-    src = _source_ct(camera)
+    src = camera.source_ct_mm
     rays = camera.rays(np.stack([tip, tip + step_px * d])) @ to_ct[:3, :3].T
     depth = float((np.asarray(tip_registered_mm, np.float64) - src) @ rays[0])
     vec = depth * (rays[1] / float(rays[1] @ rays[0]) - rays[0])
