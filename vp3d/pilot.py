@@ -307,7 +307,7 @@ class Pilot:
         if behind is None:
             return None
         pts = self.briefing.tree.points_mm
-        return visible_tip_direction(mask, tip_px, frame.camera, lifted,
+        return visible_tip_direction(mask, tip_px, frame.camera, lifted.tip_registered_mm,
                                      pts[lifted.node] - pts[behind], self._rotation(),
                                      self.params.tip_bend)
 

@@ -1,8 +1,6 @@
 """Reading where the angled tip points from one frame: the image direction of the wire's last
 millimetres, its lift into 3D, and the tests that keep only what the image shows."""
 
-from types import SimpleNamespace
-
 import cv2
 import numpy as np
 import pytest
@@ -86,26 +84,26 @@ def _scene(tip_angle_deg: float):
     a = np.radians(tip_angle_deg)
     back = tip_px - 14.0 * np.array([np.cos(a), np.sin(a)])
     cv2.line(mask, tuple(int(round(x)) for x in back), tuple(int(round(x)) for x in tip_px), 1, 3)
-    return mask.astype(bool), tip_px, camera, SimpleNamespace(tip_registered_mm=tip_mm)
+    return mask.astype(bool), tip_px, camera, tip_mm
 
 
 def test_visible_tip_direction_answers_only_where_the_end_runs_across_the_vessel():
     axis = np.array([2.0, 0.0, 0.0])     # any length
     # The end runs across the vessel (image v): answered, and it shows where the wire ends.
-    mask, tip_px, camera, lifted = _scene(90.0)
-    d = visible_tip_direction(mask, tip_px, camera, lifted, axis)
+    mask, tip_px, camera, tip_mm = _scene(90.0)
+    d = visible_tip_direction(mask, tip_px, camera, tip_mm, axis)
     assert d is not None and abs(float(d @ axis)) < 0.2
-    uv = camera.project(np.stack([lifted.tip_registered_mm, lifted.tip_registered_mm + d]))
+    uv = camera.project(np.stack([tip_mm, tip_mm + d]))
     step = (uv[1] - uv[0]) / np.linalg.norm(uv[1] - uv[0])
     assert step @ [0.0, 1.0] > np.cos(np.radians(5.0))
     # 35 degrees off the axis: across about 0.57, kept by default, not when asking for 0.7.
-    mask, tip_px, camera, lifted = _scene(35.0)
-    assert visible_tip_direction(mask, tip_px, camera, lifted, axis) is not None
+    mask, tip_px, camera, tip_mm = _scene(35.0)
+    assert visible_tip_direction(mask, tip_px, camera, tip_mm, axis) is not None
     strict = BendParams(min_across=0.7)
-    assert visible_tip_direction(mask, tip_px, camera, lifted, axis, params=strict) is None
+    assert visible_tip_direction(mask, tip_px, camera, tip_mm, axis, params=strict) is None
     # Along the vessel: no side to read.
-    mask, tip_px, camera, lifted = _scene(0.0)
-    assert visible_tip_direction(mask, tip_px, camera, lifted, axis) is None
+    mask, tip_px, camera, tip_mm = _scene(0.0)
+    assert visible_tip_direction(mask, tip_px, camera, tip_mm, axis) is None
 
 
 def test_bend_params_are_checked():

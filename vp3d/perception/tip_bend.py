@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
 
 import cv2
 import numpy as np
@@ -25,10 +24,6 @@ from vp3d.geometry import Camera
 
 __all__ = ["BendParams", "distal_direction_px", "lift_direction", "viewing_ray",
            "visible_tip_direction"]
-
-
-class _Lifted(Protocol):   # what visible_tip_direction reads of a vp3d.lifting.Lifted
-    tip_registered_mm: NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -116,13 +111,13 @@ def lift_direction(camera: Camera, tip_px: ArrayLike, direction_px: ArrayLike,
 
 
 def visible_tip_direction(mask: NDArray[np.bool_], tip_px: ArrayLike, camera: Camera,
-                          lifted: _Lifted, axis_mm: ArrayLike,
+                          tip_registered_mm: ArrayLike, axis_mm: ArrayLike,
                           registration_rotation: ArrayLike | None = None,
                           params: BendParams = BendParams()) -> NDArray[np.float64] | None:
     """The tip's direction (unit, tree frame, perpendicular to the viewing ray) where the image
-    shows it (see the module docstring), else None. ``lifted``: the tip lifted onto the tree
-    (:class:`vp3d.lifting.Lifted`); ``axis_mm``: the vessel's direction at the tip (tree frame,
-    any length and sense)."""
+    shows it (see the module docstring), else None. ``tip_registered_mm``: the 3D tip in the
+    registered CT frame (:attr:`vp3d.lifting.Lifted.tip_registered_mm`); ``axis_mm``: the
+    vessel's direction at the tip (tree frame, any length and sense)."""
     axis = np.asarray(axis_mm, np.float64)
     norm = float(np.linalg.norm(axis))
     if not norm > 1e-9:
@@ -131,7 +126,7 @@ def visible_tip_direction(mask: NDArray[np.bool_], tip_px: ArrayLike, camera: Ca
                                        far_px=params.far_px)
     if direction_px is None:
         return None
-    direction = lift_direction(camera, tip_px, direction_px, lifted.tip_registered_mm,
+    direction = lift_direction(camera, tip_px, direction_px, tip_registered_mm,
                                registration_rotation)
     if direction is None:
         return None
