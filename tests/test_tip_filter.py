@@ -121,3 +121,33 @@ def test_the_filter_is_deterministic_and_rejects_bad_input(end_on):
         FilterParams(sigma_px=0.0)
     with pytest.raises(InputError, match="relocate"):
         FilterParams(relocate=1.0)
+
+
+def test_an_overlap_held_for_many_frames_does_not_pull_the_belief_into_a_far_vessel():
+    """Wide vessel A and, 30 mm nearer the source and some 200 mm away along the tree, narrow
+    vessel C whose projection runs down A's. A tip held inside both projected tubes explains C
+    a little better every frame (its tube is narrower), but the belief on A explains it too:
+    nothing says the tip jumped, so the estimate stays on A however long the overlap lasts."""
+    trunk = np.array([[0.0, 0.0, z] for z in range(0, 51)])
+    a = _line((0, 0, 50), (0, 0, 100))
+    c = np.concatenate([_line((0, 0, 10), (40, 30, 10)), _line((40, 30, 10), (40, 30, 60)),
+                        _line((40, 30, 60), (0, 30, 60)), _line((0, 30, 60), (0, 30, 100))])
+    pts = np.concatenate([trunk, a, c])
+    par = np.concatenate([[-1], np.arange(50), [50], 51 + np.arange(len(a) - 1),
+                          [10], 51 + len(a) + np.arange(len(c) - 1)])
+    radii = np.concatenate([np.full(51 + len(a), 5.0), np.full(len(c), 1.5)])
+    tree = VesselTree.from_arrays(pts, par, radii)
+    cam = Camera.from_carm(1100.0, 800.0, 0.4, 512, 0.0, 0.0, isocenter_mm=(0.0, 0.0, 50.0))
+    a_branch = tree.branch_ids[51 + 20]
+    f = TipFilter(tree)
+    f.update(cam.project(pts[30][None])[0], cam, None)                 # on the trunk
+    for z in (40, 50, 60, 70):                                          # pushed up into A
+        out = f.update(cam.project(np.array([[0.0, 0.0, z]]))[0], cam, None, 10.0)
+    assert out.branch_id == a_branch
+    held = cam.project(np.array([[0.0, 0.0, 70.0]]))[0]
+    fit, r_px = f.tube_fit(held, cam, None)
+    c_nodes = np.arange(51 + len(a), len(pts))
+    assert fit[c_nodes].max() > 0.9 and r_px[c_nodes].min() < r_px[51 + 20] / 3   # C holds it
+    for k in range(40):
+        out = f.update(held, cam, None, (2.0, -2.0)[k % 2])
+        assert out.branch_id == a_branch and not out.relocated

@@ -18,10 +18,15 @@ instead and updates it each loop with two things the pilot knows:
   tie-break) with a Gaussian fall-off of ``sigma_px`` outside (tracking and registration error).
 
 A small uniform share ``relocate`` of the predicted belief lets it recover when the tip shows up
-where the belief did not expect it. The estimate is the branch of the node of largest belief; the
-3D point is the nearest projected point of that branch around the node, computed as
-:func:`lift_tip` does (and moved to the viewing ray). The filter is deterministic; the tree's
-neighbourhood tables are cached per tree.
+where the belief did not expect it: only then, when the tubes the belief holds fit the tip far
+worse than the best tube does (``relocate_below``). Mixed in every frame, the share would add up
+where two vessels overlap in the image: a narrower vessel there explains the tip a little better
+than the wide one that holds it, in every frame (it is the same tip on the same wall, not fresh
+evidence), and some 30 frames of that made a jump of 250 mm along the tree the estimate (task 2
+of ``experiments/registration.py``, at the left common carotid's target). The estimate is the
+branch of the node of largest belief; the 3D point is the nearest projected point of that
+branch around the node, computed as :func:`lift_tip` does (and moved to the viewing ray). The
+filter is deterministic; the tree's neighbourhood tables are cached per tree.
 """
 
 from __future__ import annotations
@@ -65,7 +70,10 @@ class FilterParams:
     command has median 0.97 (25-75 %: 0.81-1.06), and a residual spread of 3.8 mm at 8-12 mm
     commands (0.3 x 10 mm = 3 mm is the default);
     ``back_slack_mm`` / ``retract_slack_mm``: see the module docstring; ``sigma_px``: the 2D
-    error outside the projected tube; ``relocate``: the uniform share of the predicted belief;
+    error outside the projected tube; ``relocate``: the uniform share of the predicted belief,
+    mixed in when the predicted belief's mean tube fit (the likelihood without its ``1 / r_px``)
+    is below ``relocate_below`` times the best node's (0.01: the tip some 3 ``sigma_px`` outside
+    every tube it holds; 0.001 and 0.1 gave the same lifting in ``experiments/registration.py``);
     ``point_mm``: the reported point is the nearest projected point (as :func:`lift_tip`
     takes it) on the edges of the node of largest belief's branch within this distance along
     the tree of it."""
@@ -78,6 +86,7 @@ class FilterParams:
     retract_slack_mm: float = 2.0
     sigma_px: float = 3.0
     relocate: float = 1e-3
+    relocate_below: float = 0.01
     point_mm: float = 3.0
 
     def __post_init__(self) -> None:
@@ -90,6 +99,8 @@ class FilterParams:
                              field="FilterParams")
         if self.relocate >= 1:
             raise InputError(f"must be < 1, got {self.relocate}", field="relocate")
+        if self.relocate_below > 1:
+            raise InputError(f"must be <= 1, got {self.relocate_below}", field="relocate_below")
 
 
 @dataclass(frozen=True)
@@ -192,7 +203,16 @@ class TipFilter:
 
     def likelihood(self, tip_px: NDArray[np.float64], camera: Camera,
                    registration: _Registration | None) -> NDArray[np.float64]:
-        """p(tip_px | tip at node j) up to a constant, for every node (0 behind the source).
+        """p(tip_px | tip at node j) up to a constant, for every node (0 behind the source):
+        :meth:`tube_fit` over the node's projected radius ``r_px``."""
+        fit, r_px = self.tube_fit(tip_px, camera, registration)
+        return fit / r_px
+
+    def tube_fit(self, tip_px: NDArray[np.float64], camera: Camera,
+                 registration: _Registration | None
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """How well each node's projected tube holds ``tip_px``, in [0, 1] (0 behind the
+        source), and each node's projected radius (px; inf behind the source).
 
         The tip lies within the lumen, across the vessel from its nearest centerline node:
         across the projected vessel anywhere in the tube (uniform over its width: ``1 / r_px``,
@@ -219,8 +239,8 @@ class TipFilter:
         spread = np.sqrt(sigma * sigma + (r_px * np.sqrt(1.0 - cos * cos)) ** 2
                          + 0.25 * step_px * step_px)
         out = np.maximum(across - r_px, 0.0) / sigma
-        lik = np.exp(-0.5 * (out * out + (along / spread) ** 2)) / r_px
-        return np.where(ok, lik, 0.0)
+        fit = np.exp(-0.5 * (out * out + (along / spread) ** 2))
+        return np.where(ok, fit, 0.0), r_px
 
     def update(self, tip_px: ArrayLike, camera: Camera, registration: _Registration | None,
                translate_mm: float = 0.0) -> Lifted:
@@ -231,23 +251,26 @@ class TipFilter:
             raise InputError(f"must be a finite (u, v) pixel, got {tip_px!r}", field="tip_px")
         if not math.isfinite(translate_mm):
             raise InputError(f"must be finite, got {translate_mm}", field="translate_mm")
-        n = len(self.tree)
+        n, p = len(self.tree), self.params
+        fit, r_px = self.tube_fit(tip, camera, registration)
+        mixed = False
         if self.belief is None:
             first = lift_tip(tip, self.tree, camera, registration, params=self.lifting)
             prior = np.zeros(n)
             prior[first.node] = 1.0
             predicted = prior = self.predict(prior, 0.0)
         else:
-            predicted = self.predict(self.belief, translate_mm)
-            prior = (1 - self.params.relocate) * predicted + self.params.relocate / n
-        likelihood = self.likelihood(tip, camera, registration)
+            predicted = prior = self.predict(self.belief, translate_mm)
+            mixed = float(predicted @ fit) < p.relocate_below * float(fit.max())
+            if mixed:
+                prior = (1 - p.relocate) * predicted + p.relocate / n
+        likelihood = fit / r_px
         posterior = prior * likelihood
         if not posterior.sum() > 0:   # the tip explains no node at all (far outside every tube)
             posterior = likelihood + 1e-300
         posterior /= float(posterior.sum())
         node = int(np.argmax(posterior))
-        relocated = self.belief is not None and bool(
-            (1 - self.params.relocate) * predicted[node] < self.params.relocate / n)
+        relocated = mixed and bool((1 - p.relocate) * predicted[node] < p.relocate / n)
         self.belief = posterior
         near = _path_lengths(self.tree, node, self.params.point_mm)
         branch = self.tree.branch_ids
