@@ -313,11 +313,20 @@ def main() -> None:
                 "tip to their fork (max, fork radii); 3D tip error (max, local radii)",
                 f"{off.sum()} frames: {jr[:, 0].max():.2f}, {jr[:, 1].max():.2f}; "
                 f"{col(frames, 'filter_err_r')[off].max():.2f}")
+            add("filter's wrong-branch frames with the true tip within one fork radius of "
+                "their fork (the branches' shared lumen)", f"{(jr[:, 1] <= 1.0).sum()}")
+        tasks = np.array([f["task"] for f in frames])
+        add("correct branch, filter, per task (tasks in order)",
+            " / ".join(f"{(fb == tb)[tasks == t].sum()} of {(tasks == t).sum()}"
+                       for t in sorted(set(tasks.tolist()))))
         wrong = nb != tb
         add("correct branch on the frames where the naive lifting is wrong, filter / "
             "constrained", f"{_rate((fb == tb)[wrong])} / {_rate((cb == tb)[wrong])}")
         fe = col(frames, "filter_err_r")
         add("3D tip error <= local radius, filter (tip on the viewing ray)", _rate(fe <= 1.0))
+        add("3D tip error <= local radius, filter, per task (tasks in order)",
+            " / ".join(f"{(fe <= 1.0)[tasks == t].sum()} of {(tasks == t).sum()}"
+                       for t in sorted(set(tasks.tolist()))))
         ce, ne = col(frames, "constrained_err_r"), col(frames, "naive_err_r")
         add("3D tip error <= local radius, constrained / naive (tip on the viewing ray)",
             f"{_rate(ce <= 1.0)} / {_rate(ne <= 1.0)}")
