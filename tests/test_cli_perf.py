@@ -28,7 +28,7 @@ def test_perf_sim_writes_json(small, tmp_path, capsys):
         assert isinstance(metric["value"], int | float) and metric["value"] >= 0, name
         assert name in out
     assert doc["metrics"]["sim_real_time_factor"]["value"] > 0
-    assert {"platform", "cpus", "python", "numpy"} <= set(doc["machine"])
+    assert {"platform", "cpu_model", "cpus", "python", "numpy", "torch"} <= set(doc["machine"])
 
 
 def test_simulation_error_is_an_error_line(small, monkeypatch, tmp_path, capsys):

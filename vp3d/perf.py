@@ -89,14 +89,37 @@ def bench_planning(n_nodes: int = 100_000, n_queries: int = 2_000, n_baseline: i
     }
 
 
-def machine_info() -> dict[str, str | int]:
-    """What the numbers were measured on."""
-    import scipy
+# The packages whose kernels set the loop's numbers (and, across machines, its records).
+_PACKAGES = ("numpy", "scipy", "torch", "numba", "opencv-python-headless", "scikit-image",
+             "pybullet")
 
-    return {"platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count() or 0, "python": platform.python_version(),
-            "numpy": np.__version__, "scipy": scipy.__version__}
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict[str, str | int]:
+    """What the numbers were measured on: platform, CPU model, core count, Python and the
+    versions of the numerical packages (absent ones left out)."""
+    from importlib import metadata
+
+    info: dict[str, str | int] = {"platform": platform.platform(),
+                                  "processor": platform.processor() or platform.machine(),
+                                  "cpu_model": _cpu_model(), "cpus": os.cpu_count() or 0,
+                                  "python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            info[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return info
 
 
 def _lazy(module: str, name: str) -> Callable[[], Metrics]:
