@@ -22,7 +22,7 @@ where the belief did not expect it: only then, when the tubes the belief holds f
 worse than the best tube does (``relocate_below``). Mixed in every frame, the share would add up
 where two vessels overlap in the image: a narrower vessel there explains the tip a little better
 than the wide one that holds it, in every frame (it is the same tip on the same wall, not fresh
-evidence), and some 30 frames of that made a jump of 250 mm along the tree the estimate (task 2
+evidence), and some 20 frames of that made a jump of 250 mm along the tree the estimate (task 2
 of ``experiments/registration.py``, at the left common carotid's target). The estimate is the
 branch of the node of largest belief; the 3D point is the nearest projected point of that
 branch around the node, computed as :func:`lift_tip` does (and moved to the viewing ray). The
@@ -73,7 +73,8 @@ class FilterParams:
     error outside the projected tube; ``relocate``: the uniform share of the predicted belief,
     mixed in when the predicted belief's mean tube fit (the likelihood without its ``1 / r_px``)
     is below ``relocate_below`` times the best node's (0.01: the tip some 3 ``sigma_px`` outside
-    every tube it holds; 0.001 and 0.1 gave the same lifting in ``experiments/registration.py``);
+    every tube it holds; 0.001 and 0.1 gave the same lifting in a throwaway sweep of
+    ``experiments/registration.py``'s lifting part);
     ``point_mm``: the reported point is the nearest projected point (as :func:`lift_tip`
     takes it) on the edges of the node of largest belief's branch within this distance along
     the tree of it."""
