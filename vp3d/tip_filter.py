@@ -202,18 +202,12 @@ class TipFilter:
         w *= belief[rows] / np.maximum(total[rows], 1e-300)
         return np.bincount(cols, weights=w, minlength=n)
 
-    def likelihood(self, tip_px: NDArray[np.float64], camera: Camera,
-                   registration: _Registration | None) -> NDArray[np.float64]:
-        """p(tip_px | tip at node j) up to a constant, for every node (0 behind the source):
-        :meth:`tube_fit` over the node's projected radius ``r_px``."""
-        fit, r_px = self.tube_fit(tip_px, camera, registration)
-        return fit / r_px
-
     def tube_fit(self, tip_px: NDArray[np.float64], camera: Camera,
                  registration: _Registration | None
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """How well each node's projected tube holds ``tip_px``, in [0, 1] (0 behind the
-        source), and each node's projected radius (px; inf behind the source).
+        source), and each node's projected radius (px; inf behind the source); ``fit / r_px``
+        is the filter's likelihood, p(tip_px | tip at node j) up to a constant.
 
         The tip lies within the lumen, across the vessel from its nearest centerline node:
         across the projected vessel anywhere in the tube (uniform over its width: ``1 / r_px``,
