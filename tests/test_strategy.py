@@ -146,6 +146,24 @@ def test_L11_stall_guard_backs_off_a_tip_that_forward_commands_do_not_move(tree)
     assert all(off.step(at(tree, 20)).rule == "L13 forward" for _ in range(8))
 
 
+def test_L11_stall_guard_from_best_sees_through_an_estimate_that_flips_between_two_nodes(tree):
+    """With forward_stall_from_best, a still tip whose estimate flips 5 mm back and forth (more
+    than forward_stall_mm each time) under forward commands gets no nearer the target than its
+    best: after three pushes M(L()) is False once; an estimate that gains forward_stall_mm on its
+    best resets the count. Command by command (the default) the flips look like motion."""
+    best = BackwardForwardParams(forward_stall_from_best=True)
+    flips = (20, 25, 20, 25, 20)
+    s = in_forward_phase(tree, params=best)
+    rules = [s.step(at(tree, node)).rule for node in flips]
+    assert rules[:4] == ["L13 forward"] * 4     # 12 -> 20 -> 25 is progress; then flips
+    assert rules[4] == "L15 backward and rotate (forward stalled)"
+    creeping = in_forward_phase(tree, params=best)
+    assert all(creeping.step(at(tree, node)).rule == "L13 forward"
+               for node in (20, 16, 24, 20, 28, 24, 32))
+    default = in_forward_phase(tree)
+    assert all(default.step(at(tree, node)).rule == "L13 forward" for node in flips)
+
+
 def test_L11_junction_a_tip_arriving_just_past_the_fork_on_the_other_branch_is_pushed_on(tree):
     """3 mm into the wrong branch B (radius 3 mm; 2.6 mm off A's centerline, beyond
     on_path_tol_mm) after a push from the path: still in the junction, so L13; 8 mm in: off the

@@ -119,7 +119,10 @@ def test_aim_with_an_estimated_tip_direction(tree):
         assert cmd.rule == "L13 forward" and abs(cmd.rotate_deg) == pytest.approx(abs(roll))
         if roll == -90.0:
             assert cmd.rotate_deg == pytest.approx(-90.0)
-    assert s.step(at(tree, 50, tip_direction=[0, 1, 1])).rotate_deg == 0.0   # no fork near
+    # (A fresh strategy: on ``s`` the jump back would be a third push without progress.)
+    fresh = started(tree)
+    fresh.step(at(tree, 40))
+    assert fresh.step(at(tree, 50, tip_direction=[0, 1, 1])).rotate_deg == 0.0  # no fork near
 
 
 def test_no_aim_where_the_routes_side_lies_along_the_viewing_ray(tree):

@@ -7,6 +7,7 @@ name must be ``package.module:factory`` where ``factory(seed) -> Method``.
 
 from __future__ import annotations
 
+import dataclasses
 from functools import lru_cache
 
 from vp3d.errors import InputError
@@ -68,7 +69,9 @@ def pilot_strategy(name: str):
     from vp3d.strategy import BackwardForward, BackwardForwardParams, PlusParams, VP3DPlus
 
     base = BackwardForwardParams(r_th_mm=PILOT_REACH_MM)
-    return BackwardForward(base) if name == "vp3d" else VP3DPlus(PlusParams(base=base))
+    if name == "vp3d":
+        return BackwardForward(base)
+    return VP3DPlus(PlusParams(base=dataclasses.replace(base, forward_stall_from_best=True)))
 
 
 def make_method(name: str, seed: int) -> Method:

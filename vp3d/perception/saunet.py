@@ -139,17 +139,70 @@ def _folded(block: nn.Sequential) -> nn.Sequential:
     return nn.Sequential(*kept)
 
 
-def inference_copy(model: SAUNet) -> SAUNet:
+class _Folded(nn.Module):
+    """The folded network of :func:`inference_copy` (kept as ``net``) run as one function over
+    its tensors: the ~40 module calls of the layer-by-layer forward cost about a tenth of a
+    64 px region on one core. Same kernels, same order: the logits equal ``net``'s exactly."""
+
+    def __init__(self, net: SAUNet):
+        super().__init__()
+        self.net = net
+        self._enc = [_weights(b) for b in net.enc]
+        self._dec = [_weights(b) for b in net.dec]
+        self._mid_in, self._mid_out = _weights(net.bottleneck_in), _weights(net.bottleneck_out)
+        self._up = [(u.weight, u.bias) for u in net.up]
+        w0, b0 = self._enc[0][0]
+        # One input channel: as a grouped convolution of the copied channel (the same sums,
+        # 2-3x faster than the 1-channel im2col path at 48-96 px).
+        self._first = (w0.contiguous(), b0, w0.shape[0]) if w0.shape[1] == 1 else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 4 or x.shape[1] != 1 or x.shape[2] % 8 or x.shape[3] % 8:
+            raise ValueError(f"SAUNet wants (B, 1, H, W) with H, W multiples of 8, got "
+                             f"{tuple(x.shape)}")
+        skips = []
+        for level, convs in enumerate(self._enc):
+            if level == 0 and self._first is not None:
+                w, b, c = self._first
+                x = torch.relu_(F.conv2d(x.expand(-1, c, -1, -1), w, b, 1, 1, 1, c))
+                x = _convs(convs[1:], x)
+            else:
+                x = _convs(convs, x)
+            skips.append(x)
+            x = F.max_pool2d(x, 2)
+        x = self.net.attention(_convs(self._mid_in, x))
+        x = _convs(self._mid_out, x)
+        for (w, b), convs, skip in zip(self._up, self._dec, reversed(skips)):
+            x = _convs(convs, torch.cat([F.conv_transpose2d(x, w, b, 2, 1, 1), skip], dim=1))
+        return self.net.head(x)
+
+
+def _weights(block: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(weight, bias) of each conv of a folded block (conv -> ReLU pairs)."""
+    convs = [layer for layer in block if isinstance(layer, nn.Conv2d)]
+    assert all(isinstance(layer, (nn.Conv2d, nn.ReLU)) for layer in block)
+    return [(c.weight, c.bias) for c in convs]
+
+
+def _convs(convs: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
+    for w, b in convs:
+        x = torch.relu_(F.conv2d(x, w, b, 1, 1))
+    return x
+
+
+def inference_copy(model: SAUNet) -> nn.Module:
     """An eval-mode copy of ``model`` for inference only: each BatchNorm (with its running
     statistics) folded into the convolution before it, the DropBlocks (the identity in eval
     mode) removed, and the weights in channels-last layout (feed it channels-last input). Its
     logits equal ``model.eval()``'s up to float rounding (about 1e-5). On one core it runs
     1.3-1.45x faster than the eval model at 64 and 128 px, most of it from the layout
-    (interleaved medians, ``experiments/saunet_speed.py``). Not for training (no BatchNorm, no
+    (interleaved medians, ``experiments/saunet_speed.py``). The folded SAUNet is the returned
+    module's ``net``; its forward runs the layers as one function (:class:`_Folded`, the same
+    logits bit for bit, about a tenth faster at 48-64 px). Not for training (no BatchNorm, no
     DropBlock), and a snapshot: later changes to ``model`` do not reach it."""
     net = copy.deepcopy(model).eval()
     net.enc = nn.ModuleList([_folded(b) for b in net.enc])
     net.dec = nn.ModuleList([_folded(b) for b in net.dec])
     net.bottleneck_in = _folded(net.bottleneck_in)
     net.bottleneck_out = _folded(net.bottleneck_out)
-    return net.requires_grad_(False).to(memory_format=torch.channels_last)
+    return _Folded(net.requires_grad_(False).to(memory_format=torch.channels_last))

@@ -57,7 +57,13 @@ class VesselParams:
     ``use_otsu``: threshold by Otsu (the paper's method) rather than at score 0;
     ``otsu_band``: Otsu's threshold may move the cut at most this many logits from 0.
     ``min_area_px``: smallest kept component, full-frame px. ``skeleton_scale``: resolution of
-    the centerline skeleton relative to the frame (0.25: points on a 4 px grid).
+    the centerline skeleton relative to the frame (0.5: points on a 2 px grid, the working
+    grid itself). Why not coarser: on a 4 px grid (0.25) the two renal stubs of the lateral
+    view, each some 10 px wide where they leave the aorta, merge into a ladder of
+    horizontal rungs; the registration then turned the tree 6-11 degrees about the aorta's
+    axis (the rotation only those stubs observe in that view) to lay the renals on the rungs,
+    and the tip in the left renal was lifted into the aorta (task 4 seed 6, traced; at 0.5 the
+    rotation there stays within 1 degree).
     ``confident_width_px``: vessel width (full-frame px) at which width stops lowering the
     confidence. ``min_od_range``: a frame whose optical density spans less than this (blank,
     saturated) has no vessels.
@@ -68,7 +74,7 @@ class VesselParams:
     use_otsu: bool = True
     otsu_band: float = 1.5
     min_area_px: int = 400
-    skeleton_scale: float = 0.25
+    skeleton_scale: float = 0.5
     confident_width_px: float = 12.0
     min_od_range: float = 0.02
 

@@ -35,7 +35,11 @@ Where the listing is silent or ambiguous we chose (each choice names its line):
   the robot pushes, and the listing would repeat L13 forever (the estimate stays on the path).
   After ``forward_stall_loops`` forward commands in a row that each moved the estimate less
   than ``forward_stall_mm`` (a few mm: the lifted estimate jitters by 1-3 mm in a still
-  frame), M(L()) counts as False once (L15: back off and roll).
+  frame), M(L()) counts as False once (L15: back off and roll). With
+  ``forward_stall_from_best`` (vp3d-plus) the count is of forward commands that did not bring
+  the estimate ``forward_stall_mm`` nearer the target, along the path, than its best since the
+  count started: a still tip whose estimate flips between two nodes a few mm apart then
+  counts as stalled, where command by command it looks like motion every other loop.
 * **L11, junction (added)**: a tip that arrives at a fork on the path (the last command was a
   forward one from on the path) and is lifted onto the first ``on_path_fork_radii`` radii of
   the other branch lies in the junction, where the J tip still presses the ostium's rim; it
@@ -66,7 +70,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vp3d.strategy.base import Command, Observation
+from vp3d.strategy.base import Command, Observation, route_arc_mm, route_position
 from vp3d.tree import VesselTree
 
 __all__ = ["BackwardForwardParams", "BackwardForward", "StrategyState"]
@@ -86,7 +90,10 @@ class BackwardForwardParams:
     junction (0: off; see the L11 junction rule); ``stall_mm``: a backward command that moved
     the tip less than this has hit the insertion limit; ``forward_stall_loops`` forward
     commands in a row that each moved the estimate less than ``forward_stall_mm`` make the tip
-    count as off the path once (0: off; see the L11 stall guard); ``literal_replan``: fall
+    count as off the path once (0: off; see the L11 stall guard); ``forward_stall_from_best``:
+    count instead the forward commands that brought the estimate less than
+    ``forward_stall_mm`` nearer the target (along the path) than its best since the count
+    started; ``literal_replan``: fall
     through L10 to L11 as printed.
     """
 
@@ -101,6 +108,7 @@ class BackwardForwardParams:
     stall_mm: float = 1.0
     forward_stall_loops: int = 3
     forward_stall_mm: float = 3.0
+    forward_stall_from_best: bool = False
     literal_replan: bool = False
 
     def __post_init__(self) -> None:
@@ -160,11 +168,14 @@ class BackwardForward:
         self.target_node, self.target_mm = target_node, point.copy()
         self._flag_back, self._flag_on_path_last, self._w = True, True, 0   # L1
         self._path: NDArray[np.int64] | None = None
+        self._arc: tuple[NDArray[np.int64], NDArray[np.float64]] | None = None
         self._replan_pending = False
         self._last_tip_mm: NDArray[np.float64] | None = None
         self._last_was_l5 = False
         self._last_was_forward = False
         self._forward_stalls = 0
+        self._last_left_mm = math.inf     # the last estimate's distance to the target (path)
+        self._best_left_mm = math.inf     # the nearest since the stall count last reset
 
     @property
     def state(self) -> StrategyState:
@@ -201,6 +212,7 @@ class BackwardForward:
         self._last_was_l5 = cmd.rule.endswith("L5 backward")
         self._last_was_forward = cmd.translate_mm > 0
         self._last_tip_mm = obs.tip_mm
+        self._last_left_mm = self._left_mm(obs)
         self._after_command(obs, cmd)
         return cmd
 
@@ -232,8 +244,17 @@ class BackwardForward:
             on = _within_fork(self._tree, int(obs.tip_node), self._path, p.on_path_fork_radii)
         stalled = False
         if on and self._last_was_forward and p.forward_stall_loops:
-            moved = float(np.linalg.norm(obs.tip_mm - self._last_tip_mm))
-            self._forward_stalls = self._forward_stalls + 1 if moved < p.forward_stall_mm else 0
+            if p.forward_stall_from_best:
+                if self._forward_stalls == 0:
+                    self._best_left_mm = self._last_left_mm   # where the first push started
+                left = self._left_mm(obs)
+                progressed = left <= self._best_left_mm - p.forward_stall_mm
+                if progressed:
+                    self._best_left_mm = left
+            else:
+                moved = float(np.linalg.norm(obs.tip_mm - self._last_tip_mm))
+                progressed = moved >= p.forward_stall_mm
+            self._forward_stalls = 0 if progressed else self._forward_stalls + 1
             if self._forward_stalls >= p.forward_stall_loops:
                 on, stalled, self._forward_stalls = False, True, 0
         else:
@@ -263,6 +284,15 @@ class BackwardForward:
     def _plan(self, obs: Observation) -> None:
         """Plan the path from the estimated tip's node to the target node."""
         self._path = self._tree.path(obs.tip_node, self.target_node)  # type: ignore[union-attr]
+
+    def _left_mm(self, obs: Observation) -> float:
+        """How far the estimate is from the target along the planned path (inf without one)."""
+        if self._path is None:
+            return math.inf
+        path = self._path
+        if self._arc is None or self._arc[0] is not path:
+            self._arc = (path, route_arc_mm(self._tree, path))
+        return route_position(self._tree, path, self._arc[1], obs.tip_mm).to_end_mm
 
     def _on_path(self, obs: Observation) -> bool:
         """The paper's M(L()): the tip's node lies on the path, or the tip lies within

@@ -39,6 +39,17 @@ truth) and changes only how far and how much each rule moves:
   tip is already proximal to the target's branch) there is nothing to back out of: L4 answers
   "off path" at once. When it climbs, L5 backs up to ``approach_mm`` past the common ancestor in
   one command.
+* **The stall guard counts progress against the best** (L11, ``forward_stall_from_best`` in
+  ``base``). A forward command counts as stalled unless it brought the estimate 3 mm nearer
+  the target (along the path) than its best since the count started, not, as for Algorithm 1,
+  unless the estimate moved 3 mm. Why: pushing a wire jammed before the right subclavian, the
+  estimate flipped between two nodes 6 mm apart every other loop (the tip there lies nearly
+  along the LAO 60 ray), which command by command looks like motion, and vp3d-plus's
+  1-mm steps before the fork and its retreats kept it there for 120 loops (task 3 seed 8,
+  traced with the 2 px vessel skeleton). Over seeds 0-9 and 100-119 (150 records each) the
+  rule changed 4 vp3d-plus records, 3 to fewer loops (that trial: 84 loops, not the 200-loop
+  limit; 39 -> 18; 20 -> 19) and 1 to more (63 -> 89), and 4 vp3d records, each to more loops
+  (one to the limit), so Algorithm 1 keeps its command-by-command guard.
 * **M(.) ignores "behind the path"** (L11). The on-path test also accepts the vessels proximal to
   the path's common ancestor, so a tip that backed up before the path's start is not taken for a
   wrong branch (only a side branch is).
@@ -76,7 +87,8 @@ class PlusParams:
     child direction is measured this far past the fork; ``enter_step_mm``: longest advance
     within ``enter_mm`` past a fork into a side branch (the paper's mean c)."""
 
-    base: BackwardForwardParams = field(default_factory=BackwardForwardParams)
+    base: BackwardForwardParams = field(
+        default_factory=lambda: BackwardForwardParams(forward_stall_from_best=True))
     max_step_mm: float = 20.0
     min_step_mm: float = 1.0
     approach_mm: float = 3.0
