@@ -287,3 +287,15 @@ def test_one_seed_one_episode_and_it_reaches_the_target(phantom):
     other, _ = _episode(phantom, BackwardForward(), 1, seed=4)
     assert first == again and first != other
     assert error <= BackwardForwardParams().r_th_mm
+
+
+def test_L11_stall_guard_from_best_judges_a_push_into_the_junction_by_how_far_it_moved(tree):
+    """An estimate in the junction (off the path, pushed on by the junction rule) has no
+    distance along the path to gain: with forward_stall_from_best such a push counts by how
+    far the estimate moved, so a tip that keeps reaching into the other branch's first radius
+    and back is not taken for a stalled one (counted from the best, the fourth push backed off)."""
+    best = BackwardForwardParams(forward_stall_from_best=True)
+    s = in_forward_phase(tree, params=best, node=36)
+    nodes = (B_START + 2, 38, B_START + 2, 38, B_START + 2)
+    rules = [s.step(at(tree, node)).rule for node in nodes]
+    assert rules == ["L13 forward"] * 5

@@ -39,7 +39,10 @@ Where the listing is silent or ambiguous we chose (each choice names its line):
   ``forward_stall_from_best`` (vp3d-plus) the count is of forward commands that did not bring
   the estimate ``forward_stall_mm`` nearer the target, along the path, than its best since the
   count started: a still tip whose estimate flips between two nodes a few mm apart then
-  counts as stalled, where command by command it looks like motion every other loop.
+  counts as stalled, where command by command it looks like motion every other loop. An
+  estimate in the junction (below) is off the path, with no distance along it to gain: there
+  the command-by-command test applies (counted from the best, each push into the other
+  branch's first radius was a stall, and three of them a retreat from every fork).
 * **L11, junction (added)**: a tip that arrives at a fork on the path (the last command was a
   forward one from on the path) and is lifted onto the first ``on_path_fork_radii`` radii of
   the other branch lies in the junction, where the J tip still presses the ostium's rim; it
@@ -239,12 +242,14 @@ class BackwardForward:
                 return Command(cmd.translate_mm, cmd.rotate_deg, rule=f"L9-10 replan, {cmd.rule}")
             prefix = "L9-10 replan, "
         on = self._on_path(obs)                                                    # L11
+        junction = False
         if (not on and p.on_path_fork_radii and self._flag_on_path_last
                 and self._last_was_forward):
-            on = _within_fork(self._tree, int(obs.tip_node), self._path, p.on_path_fork_radii)
+            on = junction = _within_fork(self._tree, int(obs.tip_node), self._path,
+                                         p.on_path_fork_radii)
         stalled = False
         if on and self._last_was_forward and p.forward_stall_loops:
-            if p.forward_stall_from_best:
+            if p.forward_stall_from_best and not junction:
                 if self._forward_stalls == 0:
                     self._best_left_mm = self._last_left_mm   # where the first push started
                 left = self._left_mm(obs)
