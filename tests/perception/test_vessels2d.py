@@ -124,3 +124,27 @@ def test_gradient_does_not_depend_on_memory_alignment(frames, monkeypatch):
         monkeypatch.setattr(vessels2d.cv2, "Sobel", placed)
         results.append(vessels2d._grad(image))
     assert all(np.array_equal(r, results[0]) for r in results[1:])
+
+
+def test_centerline_skeleton_on_the_bounding_box_is_the_whole_frames_skeleton():
+    """Zhang-Suen runs on the mask's bounding box only: the same skeleton as on the whole
+    grid, for masks that touch the border and masks that do not."""
+    import cv2
+    from skimage.morphology import skeletonize
+
+    from vp3d.perception.vessels2d import _centerline
+
+    rng = np.random.default_rng(0)
+    p = VesselParams()
+    for _ in range(40):
+        small = np.zeros((256, 256), np.uint8)
+        for _ in range(int(rng.integers(1, 5))):
+            a, b = rng.integers(-20, 276, 2), rng.integers(-20, 276, 2)
+            cv2.line(small, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), 1,
+                     int(rng.integers(2, 14)))
+        if not small.any():
+            continue
+        pts, _ = _centerline(small, np.ones((256, 256), np.float32), 0.0, (512, 512), p)
+        rows, cols = np.nonzero(skeletonize(small > 0, method="zhang"))
+        want = np.stack([(cols + 0.5) * 2 - 0.5, (rows + 0.5) * 2 - 0.5], axis=1)
+        assert np.array_equal(pts, want)

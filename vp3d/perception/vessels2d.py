@@ -266,8 +266,14 @@ def _centerline(small: np.ndarray, score: np.ndarray, cut: float, full: tuple[in
     h, w = max(int(round(H * s)), 4), max(int(round(W * s)), 4)
     coarse = cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST) if (h, w) != (h0, w0) \
         else small
-    skel = skeletonize(coarse > 0, method="zhang")
-    rows, cols = np.nonzero(skel)
+    # Zhang-Suen on the mask's bounding box only: each pass looks at a pixel's 8 neighbours,
+    # and it takes outside the image for background as it takes the box's zero margin, so the
+    # skeleton is the same at a fraction of the cost (the vessels fill a strip of the frame).
+    x0, y0, bw, bh = cv2.boundingRect(coarse)
+    x0, y0 = max(x0 - 1, 0), max(y0 - 1, 0)
+    x1, y1 = min(x0 + bw + 2, w), min(y0 + bh + 2, h)
+    rows, cols = np.nonzero(skeletonize(coarse[y0:y1, x0:x1] > 0, method="zhang"))
+    rows, cols = rows + y0, cols + x0
     if len(rows) == 0:
         return np.zeros((0, 2)), np.zeros(0)
     sx, sy = W / w, H / h

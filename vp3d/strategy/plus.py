@@ -47,9 +47,10 @@ truth) and changes only how far and how much each rule moves:
   along the LAO 60 ray), which command by command looks like motion, and vp3d-plus's
   1-mm steps before the fork and its retreats kept it there for 120 loops (task 3 seed 8,
   traced with the 2 px vessel skeleton). Over seeds 0-9 and 100-119 (150 records each) the
-  rule changed 4 vp3d-plus records, 3 to fewer loops (that trial: 84 loops, not the 200-loop
-  limit; 39 -> 18; 20 -> 19) and 1 to more (63 -> 89), and 4 vp3d records, each to more loops
-  (one to the limit), so Algorithm 1 keeps its command-by-command guard.
+  rule, before its junction exception (``BackwardForward``'s docstring), changed 4 vp3d-plus
+  records, 3 to fewer loops (that trial: 84 loops, not the 200-loop limit; 39 -> 18;
+  20 -> 19) and 1 to more (63 -> 89), and 4 vp3d records, each to more loops (one to the
+  limit), so Algorithm 1 keeps its command-by-command guard.
 * **M(.) ignores "behind the path"** (L11). The on-path test also accepts the vessels proximal to
   the path's common ancestor, so a tip that backed up before the path's start is not taken for a
   wrong branch (only a side branch is).
