@@ -60,7 +60,7 @@ class VesselParams:
     the centerline skeleton relative to the frame (0.5: points on a 2 px grid, the working
     grid itself). Why not coarser: on a 4 px grid (0.25) the two renal stubs of the lateral
     view, each some 10 px wide where they leave the aorta, merge into a ladder of
-    horizontal rungs; the registration then turned the tree 6-11 degrees about the aorta's
+    horizontal rungs; the registration then turned the tree 3-13 degrees about the aorta's
     axis (the rotation only those stubs observe in that view) to lay the renals on the rungs,
     and the tip in the left renal was lifted into the aorta (task 4 seed 6, traced; at 0.5 the
     rotation there stays within 1 degree).

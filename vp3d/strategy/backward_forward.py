@@ -215,7 +215,8 @@ class BackwardForward:
         self._last_was_l5 = cmd.rule.endswith("L5 backward")
         self._last_was_forward = cmd.translate_mm > 0
         self._last_tip_mm = obs.tip_mm
-        self._last_left_mm = self._left_mm(obs)
+        if self.params.forward_stall_from_best:
+            self._last_left_mm = self._left_mm(obs)
         self._after_command(obs, cmd)
         return cmd
 
