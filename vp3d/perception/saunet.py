@@ -152,22 +152,19 @@ class _Folded(nn.Module):
         self._mid_in, self._mid_out = _weights(net.bottleneck_in), _weights(net.bottleneck_out)
         self._up = [(u.weight, u.bias) for u in net.up]
         w0, b0 = self._enc[0][0]
-        # One input channel: as a grouped convolution of the copied channel (the same sums,
+        # The one input channel: a grouped convolution of the copied channel (the same sums,
         # 2-3x faster than the 1-channel im2col path at 48-96 px).
-        self._first = (w0.contiguous(), b0, w0.shape[0]) if w0.shape[1] == 1 else None
+        self._first = (w0.contiguous(), b0, w0.shape[0])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 4 or x.shape[1] != 1 or x.shape[2] % 8 or x.shape[3] % 8:
             raise ValueError(f"SAUNet wants (B, 1, H, W) with H, W multiples of 8, got "
                              f"{tuple(x.shape)}")
         skips = []
+        w, b, c = self._first
+        x = torch.relu_(F.conv2d(x.expand(-1, c, -1, -1), w, b, 1, 1, 1, c))
         for level, convs in enumerate(self._enc):
-            if level == 0 and self._first is not None:
-                w, b, c = self._first
-                x = torch.relu_(F.conv2d(x.expand(-1, c, -1, -1), w, b, 1, 1, 1, c))
-                x = _convs(convs[1:], x)
-            else:
-                x = _convs(convs, x)
+            x = _convs(convs[1:] if level == 0 else convs, x)
             skips.append(x)
             x = F.max_pool2d(x, 2)
         x = self.net.attention(_convs(self._mid_in, x))
