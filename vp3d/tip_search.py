@@ -152,10 +152,12 @@ def wire_exits(mask: NDArray[np.bool_], region: NDArray[np.bool_], tip_px
     """The places (u, v), farthest from ``tip_px`` first, where the piece of ``mask`` that
     holds ``tip_px`` leaves ``region`` (its boundary, or the image border); exits closer than
     a few px are one. Empty when no mask pixel lies within 3 px of ``tip_px``."""
-    ys, xs = np.nonzero(region)
-    if len(ys) == 0:
+    # The region's bounding box (np.nonzero of a whole frame costs about 1 ms).
+    region = np.ascontiguousarray(region, dtype=bool)
+    x0, y0, bw, bh = cv2.boundingRect(region.view(np.uint8))
+    if bw == 0 or bh == 0:
         return []
-    y0, x0, y1, x1 = ys.min(), xs.min(), ys.max() + 1, xs.max() + 1
+    y1, x1 = y0 + bh, x0 + bw
     reg = region[y0:y1, x0:x1].astype(np.uint8)
     sub = (mask[y0:y1, x0:x1] & region[y0:y1, x0:x1]).astype(np.uint8)
     _, labels = cv2.connectedComponents(sub, connectivity=8)

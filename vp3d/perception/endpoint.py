@@ -20,14 +20,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
-from skimage.morphology import skeletonize
+
+from vp3d.perception.thinning import zhang_suen
+from vp3d.perception.wire_graph import geodesic, prune_round, skeleton_edges
 
 __all__ = ["EndpointParams", "WireSkeleton", "analyze_wire", "wire_endpoints", "as_mask"]
 
-_NEIGHBOURS = np.ones((3, 3), np.float32)   # _degree: 8-neighbour counts (pruning)
-_STEPS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
 
 @dataclass(frozen=True)
@@ -92,42 +90,15 @@ def as_mask(mask: object) -> NDArray[np.bool_]:
         return np.nan_to_num(arr.astype(np.float64), nan=0.0) > 0.5
 
 
-def _degree(skel: np.ndarray) -> np.ndarray:
-    """8-neighbour count of every skeleton pixel (0 off the skeleton)."""
-    u8 = skel.astype(np.uint8)
-    n = cv2.filter2D(u8, cv2.CV_16S, _NEIGHBOURS, borderType=cv2.BORDER_CONSTANT) - u8
-    return np.where(skel, n, 0)
-
-
 def _prune(skel: np.ndarray, prune_px: int, rounds: int) -> np.ndarray:
-    """Remove branches shorter than ``prune_px`` that run from an endpoint to a junction."""
-    H, W = skel.shape
+    """Remove branches shorter than ``prune_px`` that run from an endpoint to a junction
+    (:func:`~vp3d.perception.wire_graph.prune_round`, up to ``rounds`` times)."""
     for _ in range(rounds):
-        deg = _degree(skel)
-        ends = np.argwhere(deg == 1)
-        removed = False
-        for r0, c0 in ends:
-            path, prev, cur = [(r0, c0)], None, (r0, c0)
-            while len(path) <= prune_px:
-                nxt = [(cur[0] + dr, cur[1] + dc) for dr, dc in _STEPS
-                       if 0 <= cur[0] + dr < H and 0 <= cur[1] + dc < W
-                       and skel[cur[0] + dr, cur[1] + dc] and (cur[0] + dr, cur[1] + dc) != prev
-                       and (cur[0] + dr, cur[1] + dc) not in path]
-                if len(nxt) != 1 or deg[nxt[0]] >= 3:
-                    break
-                prev, cur = cur, nxt[0]
-                path.append(cur)
-            else:
-                continue          # long enough: a real branch
-            at_junction = any(deg[p] >= 3 for p in nxt) if nxt else False
-            if at_junction and len(path) < prune_px:
-                rr, cc = zip(*path)
-                skel[list(rr), list(cc)] = False
-                removed = True
-        if not removed:
+        work = skel.astype(np.uint8)
+        if not prune_round(work, prune_px):
             break
         # Removing a spur can leave a 2-px stub at the junction; a thinning pass cleans it.
-        skel = skeletonize(skel, method="zhang")
+        skel = zhang_suen(work)
     return skel
 
 
@@ -167,7 +138,7 @@ def analyze_wire(mask: object, params: EndpointParams = EndpointParams(),
                                 cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     if not crop.any():
         return none
-    skel = _prune(skeletonize(crop > 0, method="zhang"), params.prune_px, params.prune_rounds)
+    skel = _prune(zhang_suen(crop), params.prune_px, params.prune_rounds)
     graph = _Graph(skel, params.bridge_px)
     rr, cc = graph.rr, graph.cc
     b = params.border_px
@@ -195,6 +166,30 @@ def analyze_wire(mask: object, params: EndpointParams = EndpointParams(),
     return WireSkeleton(full, pts.reshape(-1, 2), along, wire_id, anchored)
 
 
+def _components(piece: NDArray[np.int64], a: NDArray[np.int64], b: NDArray[np.int64]
+                ) -> NDArray[np.int64]:
+    """Per pixel, its component once the pieces ``a[k]`` and ``b[k]`` are joined, numbered
+    0, 1, ... in the order of each component's first pixel (the numbering of
+    :func:`scipy.sparse.csgraph.connected_components` on the same graph)."""
+    root = np.arange(int(piece.max(initial=0)) + 1)
+
+    def find(x: int) -> int:
+        while root[x] != x:
+            root[x] = root[root[x]]
+            x = int(root[x])
+        return x
+
+    for x, y in zip(a.tolist(), b.tolist()):
+        rx, ry = find(x), find(y)
+        if rx != ry:
+            root[max(rx, ry)] = min(rx, ry)
+    label = np.array([find(x) for x in range(len(root))])[piece]
+    _, first, inverse = np.unique(label, return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[inverse.ravel()]
+
+
 class _Graph:
     """The skeleton as a graph: 8-neighbour edges (length 1 or sqrt 2) plus *bridges* between
     endpoints of different pieces closer than ``bridge_px`` (a gap in the mask), their
@@ -203,31 +198,23 @@ class _Graph:
     def __init__(self, skel: np.ndarray, bridge_px: float):
         rr, cc = np.nonzero(skel)
         self.rr, self.cc = rr, cc
-        h, w = skel.shape
-        ids = np.full((h + 2, w + 2), -1, np.int64)      # padded: no bounds checks below
-        ids[rr + 1, cc + 1] = np.arange(len(rr))
-        src, dst, wt = [], [], []
-        for dr, dc in ((0, 1), (1, -1), (1, 0), (1, 1)):  # each undirected edge once
-            other = ids[rr + 1 + dr, cc + 1 + dc]
-            ok = other >= 0
-            src.append(np.flatnonzero(ok)), dst.append(other[ok])
-            wt.append(np.full(int(ok.sum()), np.hypot(dr, dc)))
         n = len(rr)
-        src_a, dst_a, wt_a = np.concatenate(src), np.concatenate(dst), np.concatenate(wt)
+        src_a, dst_a, wt_a = skeleton_edges(rr, cc, skel.shape)
         deg = np.bincount(src_a, minlength=n) + np.bincount(dst_a, minlength=n)
         self.ends = np.flatnonzero(deg == 1)
         # The pieces of the 8-neighbour graph are the skeleton's 8-connected components.
         piece = cv2.connectedComponents(skel.astype(np.uint8), connectivity=8)[1][rr, cc]
         e = self.ends
+        pairs = np.zeros((2, 0), np.int64)
         if len(e) > 1 and bridge_px > 0:
             d = np.hypot(rr[e, None] - rr[None, e], cc[e, None] - cc[None, e])
             i, j = np.nonzero((d <= bridge_px) & (piece[e, None] != piece[None, e]))
             up = i < j
-            src_a = np.r_[src_a, e[i[up]]]
-            dst_a = np.r_[dst_a, e[j[up]]]
+            pairs = np.stack([e[i[up]], e[j[up]]])
+            src_a, dst_a = np.r_[src_a, pairs[0]], np.r_[dst_a, pairs[1]]
             wt_a = np.r_[wt_a, d[i[up], j[up]]]
-        self.graph = coo_matrix((wt_a, (src_a, dst_a)), shape=(n, n)).tocsr()
-        _, self.comp = connected_components(self.graph, directed=False)
+        self.edges = (src_a, dst_a, wt_a)
+        self.comp = _components(piece, piece[pairs[0]], piece[pairs[1]])
         self.sizes = np.bincount(self.comp)
 
     def along(self, ends: np.ndarray, near: np.ndarray, shape: tuple[int, int],
@@ -248,7 +235,7 @@ class _Graph:
                                           W - 1 - cc[cand] - x0])
                 mine = cand[[int(np.argmin(edge))]]
             starts.extend(mine.tolist())
-        dist = dijkstra(self.graph, directed=False, indices=starts, min_only=True)
+        dist = geodesic(len(rr), *self.edges, np.asarray(starts, np.int64))
         d = dist[ends]
         return np.where(np.isfinite(d), d, 0.0).astype(np.float64)
 

@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from skimage.morphology import skeletonize
+
+from vp3d.perception.thinning import zhang_suen
 
 __all__ = ["VesselParams", "VesselSegmentation", "segment_vessels", "vessel_features",
            "vessel_score", "FEATURE_NAMES", "DEFAULT_WEIGHTS"]
@@ -272,7 +273,7 @@ def _centerline(small: np.ndarray, score: np.ndarray, cut: float, full: tuple[in
     x0, y0, bw, bh = cv2.boundingRect(coarse)
     x0, y0 = max(x0 - 1, 0), max(y0 - 1, 0)
     x1, y1 = min(x0 + bw + 2, w), min(y0 + bh + 2, h)
-    rows, cols = np.nonzero(skeletonize(coarse[y0:y1, x0:x1] > 0, method="zhang"))
+    rows, cols = np.nonzero(zhang_suen(coarse[y0:y1, x0:x1]))
     rows, cols = rows + y0, cols + x0
     if len(rows) == 0:
         return np.zeros((0, 2)), np.zeros(0)
