@@ -104,6 +104,47 @@ def test_along_the_vessel_the_image_wins_over_the_motion_model(end_on):
     assert np.linalg.norm(out.tip_mm - tree.points_mm[a_nodes[13]]) < 1.5
 
 
+def _inclined(theta_deg: float):
+    """One straight vessel (radius 4 mm, 1 mm nodes) through the isocenter, inclined
+    ``theta_deg`` out of the AP view's image plane (toward the source along y), and its
+    axis, and the unit vector across it that projects onto the projected axis."""
+    t = np.radians(theta_deg)
+    axis = np.array([0.0, np.sin(t), np.cos(t)])
+    pts = np.array([(s - 40.0) * axis for s in range(81)])
+    tree = VesselTree.from_arrays(pts, np.arange(-1, 80), np.full(81, 4.0))
+    cam = Camera.from_carm(1100.0, 800.0, 0.4, 512, 0.0, 0.0, isocenter_mm=(0.0, 0.0, 0.0))
+    return tree, cam, axis, np.array([0.0, -np.cos(t), np.sin(t)])
+
+
+def test_along_a_foreshortened_vessel_the_lumen_is_uniform():
+    """Seen 70 degrees out of the image plane, a tip anywhere on the lumen's cross-section
+    projects up to r_px * sin(70) along the projected axis: every node whose cross-section
+    covers the tip fits it fully, and the fit falls off only beyond."""
+    tree, cam, axis, across = _inclined(70.0)
+    f = TipFilter(tree)
+    tip = cam.project((tree.points_mm[40] + 3.0 * across)[None])[0]
+    fit, r_px = f.tube_fit(tip, cam, None)
+    reach = np.flatnonzero(fit > 0.999)
+    assert 40 in set(reach.tolist()) and len(reach) >= 5
+    assert fit[[0, 80]].max() < 0.01
+
+
+def test_a_wire_on_the_wall_of_a_foreshortened_vessel_is_tracked_by_the_commands():
+    """A wire pushed 2 mm a frame along a vessel seen 70 degrees out of the image plane, held
+    3 mm off the centerline on the wall whose offset projects along the vessel (in every frame:
+    the same offset, not fresh evidence). The reported node follows the pushes, within 2 mm
+    of the true depth, and is the node of largest belief."""
+    tree, cam, axis, across = _inclined(70.0)
+    f = TipFilter(tree)
+    for k in range(15):
+        s = 20 + 2 * k
+        tip = cam.project((tree.points_mm[s] + 3.0 * across)[None])[0]
+        out = f.update(tip, cam, None, 0.0 if k == 0 else 2.0)
+        assert out.node == int(np.argmax(f.belief))
+        if k >= 3:
+            assert abs(int(out.node) - s) <= 2, (k, out.node, s)
+
+
 def test_the_filter_is_deterministic_and_rejects_bad_input(end_on):
     tree, cam, _, _ = end_on
     px = cam.project(tree.points_mm[[20, 30, 40]])

@@ -16,6 +16,12 @@ instead and updates it each loop with two things the pilot knows:
   holds it, uniformly across the tube's width, so the likelihood is ``1 / r_px`` inside (a
   narrow vessel explains a tip better than a wide one that also covers it: Bayes, not a
   tie-break) with a Gaussian fall-off of ``sigma_px`` outside (tracking and registration error).
+  Along the projected vessel it is uniform too, over what the lumen's cross-section covers
+  there (``r_px`` times the sine of the vessel's inclination to the image plane): a wire
+  against the wall of a vessel seen nearly end-on shows up that far along it, in every frame,
+  and a peaked likelihood read that same offset as fresh evidence each time, pulling the
+  belief some 5-8 mm along the vessel (the right subclavian in the LAO 60 view of task 3 of
+  ``experiments/registration.py``).
 
 A small uniform share ``relocate`` of the predicted belief lets it recover when the tip shows up
 where the belief did not expect it: only then, when the tubes the belief holds fit the tip far
@@ -24,8 +30,7 @@ where two vessels overlap in the image: a narrower vessel there explains the tip
 than the wide one that holds it, in every frame (it is the same tip on the same wall, not fresh
 evidence), and some 20 frames of that made a jump of 250 mm along the tree the estimate (task 2
 of ``experiments/registration.py``, at the left common carotid's target). The estimate is the
-branch of the node of largest belief; the 3D point is the nearest projected point of that
-branch around the node, computed as :func:`lift_tip` does (and moved to the viewing ray). The
+node of largest belief, its 3D point moved to the viewing ray as :func:`lift_tip` moves one. The
 filter is deterministic; the tree's neighbourhood tables are cached per tree.
 """
 
@@ -77,7 +82,11 @@ class FilterParams:
     ``experiments/registration.py``'s lifting part);
     ``point_mm``: the reported point is the nearest projected point (as :func:`lift_tip`
     takes it) on the edges of the node of largest belief's branch within this distance along
-    the tree of it."""
+    the tree of it; 0, the default, reports that node itself. Along a vessel seen nearly
+    end-on the nearest projected point lies where the wire's offset from the centerline puts
+    it, not where the tip is: with 3 mm, 37 (and with the uniform likelihood along, 45) of
+    task 3's 60 frames in ``experiments/registration.py`` had the 3D tip within the local
+    radius, with 0, 52 (throwaway runs of that experiment's lifting part, task by task)."""
 
     window_mm: float = 30.0
     gain: float = 1.0
@@ -88,7 +97,7 @@ class FilterParams:
     sigma_px: float = 3.0
     relocate: float = 1e-3
     relocate_below: float = 0.01
-    point_mm: float = 3.0
+    point_mm: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -210,12 +219,12 @@ class TipFilter:
         is the filter's likelihood, p(tip_px | tip at node j) up to a constant.
 
         The tip lies within the lumen, across the vessel from its nearest centerline node:
-        across the projected vessel anywhere in the tube (uniform over its width: ``1 / r_px``,
-        with a ``sigma_px`` fall-off outside); along the projected vessel it projects where
-        its node does, up to what an across offset shows along the axis when the vessel is
-        inclined to the image plane (``r_px * sin(inclination)``), the tracking error
-        (``sigma_px``) and half the projected node spacing (a normal density of that spread).
-        A vessel seen end-on is thus isotropic and one in the image plane is sharp along."""
+        across the projected vessel anywhere in the tube's width; along it, anywhere within
+        what an across offset shows along the axis when the vessel is inclined to the image
+        plane (``r_px * sin(inclination)``). Both are uniform, with a Gaussian fall-off
+        outside (``sigma_px``; along, also half the projected node spacing). A vessel seen
+        end-on thus leaves the tip's place along it to the motion model, and one in the image
+        plane is sharp along."""
         reg = _registered(self.tree, registration)
         uv = camera.project(reg)
         depth = camera.depth_mm(reg)
@@ -231,10 +240,11 @@ class TipFilter:
         along = (rel * tangent).sum(1) / np.maximum(step_px, 1e-9)
         across = np.sqrt(np.maximum((rel * rel).sum(1) - along * along, 0.0))
         sigma = self.params.sigma_px
-        spread = np.sqrt(sigma * sigma + (r_px * np.sqrt(1.0 - cos * cos)) ** 2
-                         + 0.25 * step_px * step_px)
+        half_along = r_px * np.sqrt(1.0 - cos * cos)
+        spread = np.sqrt(sigma * sigma + 0.25 * step_px * step_px)
         out = np.maximum(across - r_px, 0.0) / sigma
-        fit = np.exp(-0.5 * (out * out + (along / spread) ** 2))
+        out_along = np.maximum(np.abs(along) - half_along, 0.0) / spread
+        fit = np.exp(-0.5 * (out * out + out_along * out_along))
         return np.where(ok, fit, 0.0), r_px
 
     def update(self, tip_px: ArrayLike, camera: Camera, registration: _Registration | None,
