@@ -14,9 +14,11 @@ and the share of loops over the 33 ms budget. The run's own conditions apply: wi
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
+from vp3d.errors import InputError
 from vp3d.records import read_episodes
 
 
@@ -25,7 +27,11 @@ def main() -> None:
     ap.add_argument("episodes", help="a run's episodes.jsonl")
     ap.add_argument("--budget-ms", type=float, default=33.0)
     args = ap.parse_args()
-    rows = read_episodes(args.episodes)
+    try:
+        rows = read_episodes(args.episodes)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     print("| method | episodes | control loops | p50 ms | p95 ms | p99 ms | loops over budget |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for method in sorted({r["method"] for r in rows}):

@@ -77,9 +77,9 @@ def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator)
                        "before_px": reprojection_error_px(case.camera, P, np.eye(4), Z, case),
                        "before_curve_px": curve_distance_px(case.camera, P, par, np.eye(4), Z,
                                                             case)}
+                # Non-rigid runs on the undeformed cases too: what it leaves there is its floor
+                # on these 2D points (noise and clutter), below which no error can be halved.
                 for label, nr in (("rigid", False), ("nonrigid", True)):
-                    if deform_mm == 0 and nr:
-                        continue
                     t0, c0 = time.perf_counter(), time.process_time()
                     res = register(P, par, case.points_px, case.camera, nonrigid=nr)
                     row[f"{label}_ms"] = 1e3 * (time.perf_counter() - t0)
@@ -281,6 +281,16 @@ def main() -> None:
         _rate(col(deformed, "nonrigid_curve_px") <= 0.5 * col(deformed, "rigid_curve_px")))
     add("deformed: trials where non-rigid < rigid (curve)",
         _rate(col(deformed, "nonrigid_curve_px") < col(deformed, "rigid_curve_px")))
+    floor = float(np.median(col(rigid, "nonrigid_curve_px")))
+    add("undeformed: curve error after non-rigid (median px; its floor on these 2D points)",
+        f"{floor:.2f}")
+    ratio = (np.median(col(deformed, "nonrigid_curve_px"))
+             / np.median(col(deformed, "rigid_curve_px")))
+    add("deformed: median non-rigid / median rigid-only curve error", f"{ratio:.2f}")
+    big = col(deformed, "rigid_curve_px") >= 2.0 * floor
+    add(f"deformed: trials where non-rigid <= half rigid (curve), of those whose rigid-only "
+        f"error is at least twice the floor ({2.0 * floor:.2f} px)",
+        _rate((col(deformed, "nonrigid_curve_px") <= 0.5 * col(deformed, "rigid_curve_px"))[big]))
     add("cold rigid + non-rigid time, cpu / wall (median ms)",
         f"{med(col(deformed, 'nonrigid_cpu_ms'))} / {med(col(deformed, 'nonrigid_ms'))}")
     add("warm rigid in the simulator sequences, cpu / wall (median ms)",
