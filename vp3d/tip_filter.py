@@ -277,9 +277,13 @@ class TipFilter:
         node = int(np.argmax(posterior))
         relocated = mixed and bool((1 - p.relocate) * predicted[node] < p.relocate / n)
         self.belief = posterior
-        near = _path_lengths(self.tree, node, self.params.point_mm)
         branch = self.tree.branch_ids
-        near[branch != branch[node]] = np.inf
+        if self.params.point_mm > 0:
+            near = _path_lengths(self.tree, node, self.params.point_mm)
+            near[branch != branch[node]] = np.inf
+        else:   # the node itself: no graph search (about 0.2 ms a loop on the default map)
+            near = np.full(n, np.inf)
+            near[node] = 0.0
         lifted = _lift(tip, self.tree, camera, registration, near, None, 0.0)
         return dataclasses.replace(lifted, branch_id=int(branch[lifted.node]),
                                    n_candidates=int((posterior > 1e-6).sum()),
