@@ -2,16 +2,16 @@
 results/registration/registration.md.
 
 Part 1 (rigid): known perturbations (each translation component uniform in ±10 mm, each rotation
-component in ±10°) on the default phantom's five task views and procedural variants; 2D points
-= the true projected centerline densified to ~1 px, 0.5 px noise, 30 % clutter, a detector
-window that shows at most 60 % of the tree. Part 2 (non-rigid): the same with a smooth random
-deformation (peak 5 mm). Part 3 (lifting): oracle-driven simulator runs on the five tasks with
-respiratory (5 mm) and cardiac (5 %) motion; every frame is registered from the previous one
-(2D points = the moving projected centerline with noise; a rigid chain, used for the lifting,
-and a non-rigid chain, timed) and the rendered tip lifted both ways. The 3D tip error is the
-distance from the true tip (inside the lumen, off the centerline by up to a radius) to the
-lifted estimate (the centerline point moved onto the viewing ray; the centerline point itself
-is reported too), divided by the local radius.
+component in ±10°) on the default phantom's five task views and procedural variants; 2D points = the
+true projected centerline densified to ~1 px, 0.5 px noise, 30 % clutter, a detector window that
+shows at most 60 % of the tree. Part 2 (non-rigid): the same with a smooth random deformation (peak
+5 mm), once anywhere on the tree and once centred on the vessels in view. Part 3 (lifting): oracle-
+driven simulator runs on the five tasks with respiratory (5 mm) and cardiac (5 %) motion; every
+frame is registered from the previous one (2D points = the moving projected centerline with noise; a
+rigid chain, used for the lifting, and a non-rigid chain, timed) and the rendered tip lifted both
+ways. The 3D tip error is the distance from the true tip (inside the lumen, off the centerline by up
+to a radius) to the lifted estimate (the centerline point moved onto the viewing ray; the centerline
+point itself is reported too), divided by the local radius.
 
     .venv/bin/python experiments/registration.py [--trials 4] [--variants 2] [--commands 60]
 """
@@ -64,16 +64,25 @@ def _phantoms(cfg: Config, rng: np.random.Generator):
         yield f"variant{k}", generate_phantom(random_params(np.random.default_rng(seed)), seed)
 
 
-def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator) -> list[dict]:
+def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator,
+                        in_view: bool = False) -> list[dict]:
+    """``in_view``: the deformation centred on the vessels the window shows (``make_case``'s
+    ``deform_in_view``), so that every trial's vessels in view are deformed."""
     rows = []
     for name, ph in _phantoms(cfg, rng):
         P, par = ph.tree.points_mm, ph.tree.parents
         for task in sorted(ph.tasks):
             cam = ph.camera(ph.task(task).view)
             for _ in range(cfg.trials):
-                case = make_case(P, par, cam, rng, deform_mm=deform_mm, deform_length_mm=25.0)
+                case = make_case(P, par, cam, rng, deform_mm=deform_mm, deform_length_mm=25.0,
+                                 deform_in_view=in_view)
                 Z = np.zeros_like(P)
+                true_mm = se3.transform_points(case.T_true, P + case.displacements_true_mm)
+                forks = ph.tree.bifurcations
                 row = {"phantom": name, "task": task, "visible": case.visible_fraction,
+                       # A fork pins the slide along the vessels that one view cannot see.
+                       "fork_in_view": bool(case.camera.in_image(
+                           case.camera.project(true_mm[forks]), margin_px=16.0).any()),
                        "before_px": reprojection_error_px(case.camera, P, np.eye(4), Z, case),
                        "before_curve_px": curve_distance_px(case.camera, P, par, np.eye(4), Z,
                                                             case)}
@@ -227,6 +236,7 @@ def main() -> None:
     rng = np.random.default_rng(cfg.seed)
     rigid = registration_trials(cfg, 0.0, rng)
     deformed = registration_trials(cfg, 5.0, rng)
+    in_view = registration_trials(cfg, 5.0, rng, in_view=True)
     frames, times = lifting_runs(cfg)
 
     def col(rows, key):
@@ -263,6 +273,9 @@ def main() -> None:
         "each other, p99): unobservable in this view", f"{same.sum()}/{missed.sum()}")
     add("success: node error <= 1 px, or the same picture as the true pose",
         _rate(~missed | same))
+    fork = col(rigid, "fork_in_view").astype(bool)
+    add("success: node error <= 1 px, trials whose window shows a fork (16 px inside) / "
+        "the others", f"{_rate((~missed)[fork])} / {_rate((~missed)[~fork])}")
     conv = col(rigid, "rigid_converged").astype(bool)
     bad = col(rigid, "rigid_curve_px") > 1.0
     add("curve failures flagged converged=False", f"{(bad & ~conv).sum()}/{bad.sum()}")
@@ -291,6 +304,18 @@ def main() -> None:
     add(f"deformed: trials where non-rigid <= half rigid (curve), of those whose rigid-only "
         f"error is at least twice the floor ({2.0 * floor:.2f} px)",
         _rate((col(deformed, "nonrigid_curve_px") <= 0.5 * col(deformed, "rigid_curve_px"))[big]))
+    add("deformed in view (the bumps centred on the vessels the window shows, peak 5 mm among "
+        "them): trials", len(in_view))
+    add("deformed in view: curve error rigid-only / non-rigid (median px)",
+        f"{np.median(col(in_view, 'rigid_curve_px')):.2f} / "
+        f"{np.median(col(in_view, 'nonrigid_curve_px')):.2f}")
+    ratio_view = (np.median(col(in_view, "nonrigid_curve_px"))
+                  / np.median(col(in_view, "rigid_curve_px")))
+    add("deformed in view: median non-rigid / median rigid-only curve error", f"{ratio_view:.2f}")
+    add("deformed in view: trials where non-rigid <= half rigid (curve)",
+        _rate(col(in_view, "nonrigid_curve_px") <= 0.5 * col(in_view, "rigid_curve_px")))
+    add("deformed in view: trials where non-rigid < rigid (curve)",
+        _rate(col(in_view, "nonrigid_curve_px") < col(in_view, "rigid_curve_px")))
     add("cold rigid + non-rigid time, cpu / wall (median ms)",
         f"{med(col(deformed, 'nonrigid_cpu_ms'))} / {med(col(deformed, 'nonrigid_ms'))}")
     add("warm rigid in the simulator sequences, cpu / wall (median ms)",

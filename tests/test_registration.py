@@ -71,6 +71,30 @@ def test_nonrigid_halves_the_error_on_a_deformed_tree(setup):
     assert np.abs(nonrigid.displacements_mm).max() > 0.5
 
 
+def test_deformation_in_view_deforms_the_vessels_the_window_shows(setup):
+    P, par, phantom = setup
+    cam = phantom.camera(phantom.task(3).view)
+    shown_peak = []
+    for seed in range(4):
+        case = make_case(P, par, cam, np.random.default_rng(seed), deform_mm=5.0,
+                         deform_length_mm=25.0, deform_in_view=True)
+        assert 0.3 <= case.visible_fraction <= 0.6
+        moved = se3.transform_points(case.T_true, P + case.displacements_true_mm)
+        shown = case.camera.in_image(case.camera.project(moved))
+        shown_peak.append(np.linalg.norm(case.displacements_true_mm, axis=1)[shown].max())
+    # Anywhere on the tree, seed 1's window shows 0.006 mm of it; centred, about the peak.
+    assert min(shown_peak) > 4.0
+
+
+def test_the_default_case_is_unchanged_by_the_in_view_option(setup):
+    # The sum of seed 0's 2D points as the code before deform_in_view drew them: the
+    # experiment's first two parts keep their trials.
+    P, par, phantom = setup
+    case = make_case(P, par, phantom.camera(phantom.task(3).view), np.random.default_rng(0),
+                     deform_mm=5.0, deform_length_mm=25.0)
+    assert case.points_px.sum() == pytest.approx(207782.988417, abs=1e-5)
+
+
 def test_cold_start_finds_partial_views_among_clutter(setup):
     # One case per task view, +-10 mm / +-10 deg, 30 % clutter, at most 60 % of the tree in
     # view: the cases where a single local search from the calibration got stuck before.

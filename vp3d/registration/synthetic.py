@@ -57,14 +57,19 @@ def random_rigid(rng: np.random.Generator, max_mm: float, max_deg: float, centre
 
 
 def smooth_field(points_mm: Arr, rng: np.random.Generator, amplitude_mm: float,
-                 length_mm: float = 40.0, n_centres: int = 8) -> Arr:
+                 length_mm: float = 40.0, n_centres: int = 8,
+                 within: NDArray[np.bool_] | None = None) -> Arr:
     """A smooth random displacement field (N, 3): Gaussian bumps of width ``length_mm`` at
-    random centres near the points, scaled so the largest displacement is ``amplitude_mm``."""
-    centres = points_mm[rng.integers(0, len(points_mm), n_centres)]
+    random centres near the points, scaled so the largest displacement is ``amplitude_mm``.
+    ``within`` (N,) bool: draw the centres among those points only and take the largest
+    displacement over them (the field still covers every point)."""
+    pool = points_mm if within is None or not within.any() else points_mm[within]
+    centres = pool[rng.integers(0, len(pool), n_centres)]
     vec = rng.normal(size=(n_centres, 3))
     d2 = ((points_mm[:, None, :] - centres[None]) ** 2).sum(-1)
     field = np.exp(-d2 / (2 * length_mm**2)) @ vec
-    peak = float(np.linalg.norm(field, axis=1).max())
+    norms = np.linalg.norm(field, axis=1)
+    peak = float(norms.max() if within is None or not within.any() else norms[within].max())
     return field * (amplitude_mm / max(peak, 1e-12))
 
 
@@ -80,27 +85,14 @@ class Case:
     visible_fraction: float
 
 
-def make_case(points_mm: Arr, parents: NDArray[np.int64], camera: Camera,
-              rng: np.random.Generator, *, max_mm: float = 10.0, max_deg: float = 10.0,
-              noise_px: float = 0.5, outlier_fraction: float = 0.3,
-              max_visible_fraction: float = 0.6, deform_mm: float = 0.0,
-              deform_length_mm: float = 40.0) -> Case:
-    """A case in ``camera``'s view: a random rigid motion (``max_mm``, ``max_deg``), an optional
-    smooth deformation of peak ``deform_mm``, noise, ``outlier_fraction`` of the 2D points as
-    clutter (half scattered points, half short random curves), and a window of the detector
-    (at least 128 px wide) that holds at most ``max_visible_fraction`` of the tree nodes in
-    the full view at the true pose."""
-    uv0 = camera.project(points_mm)
-    full = camera.in_image(uv0)
-    centre = points_mm[full].mean(axis=0) if full.any() else points_mm.mean(axis=0)
-    T = random_rigid(rng, max_mm, max_deg, centre)
-    r = smooth_field(points_mm, rng, deform_mm, deform_length_mm) if deform_mm > 0 \
-        else np.zeros_like(points_mm)
-    moved = se3.transform_points(T, points_mm + r)
+def _window(camera: Camera, moved: Arr, rng: np.random.Generator,
+            max_visible_fraction: float) -> tuple[Camera, float]:
+    """A square detector window (at least 128 px) that shows 30 % to ``max_visible_fraction``
+    of the nodes ``moved`` has in the full view (the full detector when none is found in 200
+    draws, or when ``max_visible_fraction`` is 1), and the fraction it shows."""
     uv = camera.project(moved)
     vis = camera.in_image(uv)
     W, H = camera.size_px
-    cam, frac = camera, 1.0
     if max_visible_fraction < 1.0 and vis.any():
         for _ in range(200):
             size = int(rng.integers(128, max(W, H) // 4 * 3))
@@ -110,8 +102,46 @@ def make_case(points_mm: Arr, parents: NDArray[np.int64], camera: Camera,
             cam_try = crop_camera(camera, u0, v0, size, size)
             f = float(cam_try.in_image(cam_try.project(moved)).sum() / vis.sum())
             if 0.3 <= f <= max_visible_fraction:
-                cam, frac = cam_try, f
-                break
+                return cam_try, f
+    return camera, 1.0
+
+
+def make_case(points_mm: Arr, parents: NDArray[np.int64], camera: Camera,
+              rng: np.random.Generator, *, max_mm: float = 10.0, max_deg: float = 10.0,
+              noise_px: float = 0.5, outlier_fraction: float = 0.3,
+              max_visible_fraction: float = 0.6, deform_mm: float = 0.0,
+              deform_length_mm: float = 40.0, deform_in_view: bool = False) -> Case:
+    """A case in ``camera``'s view: a random rigid motion (``max_mm``, ``max_deg``), an optional
+    smooth deformation of peak ``deform_mm``, noise, ``outlier_fraction`` of the 2D points as
+    clutter (half scattered points, half short random curves), and a window of the detector
+    (at least 128 px wide) that holds at most ``max_visible_fraction`` of the tree nodes in
+    the full view at the true pose. ``deform_in_view``: the window is chosen first (on the
+    rigidly moved tree) and the deformation's bumps are centred on the nodes it shows, its
+    peak ``deform_mm`` reached among them (window and deformation drawn again, up to 20
+    times, until the deformed tree still shows 30 % to ``max_visible_fraction`` in it);
+    otherwise the bumps lie anywhere on the tree and the window (chosen on the deformed tree)
+    may show little of the deformation."""
+    uv0 = camera.project(points_mm)
+    full = camera.in_image(uv0)
+    centre = points_mm[full].mean(axis=0) if full.any() else points_mm.mean(axis=0)
+    T = random_rigid(rng, max_mm, max_deg, centre)
+    late = deform_mm > 0 and deform_in_view
+    r = smooth_field(points_mm, rng, deform_mm, deform_length_mm) \
+        if deform_mm > 0 and not late else np.zeros_like(points_mm)
+    moved = se3.transform_points(T, points_mm + r)
+    cam, frac = _window(camera, moved, rng, max_visible_fraction)
+    rigid = moved
+    for attempt in range(20 if late else 0):
+        shown = cam.in_image(cam.project(rigid))
+        r = smooth_field(points_mm, rng, deform_mm, deform_length_mm, within=shown)
+        moved = se3.transform_points(T, points_mm + r)
+        vis = camera.in_image(camera.project(moved))
+        frac = float(cam.in_image(cam.project(moved)).sum() / max(int(vis.sum()), 1))
+        # The deformation moves nodes across the window's edge: another window until the
+        # deformed tree still shows 30 % to max_visible_fraction there (the last try stands).
+        if 0.3 <= frac <= max_visible_fraction or max_visible_fraction >= 1.0 or attempt == 19:
+            break
+        cam, frac = _window(camera, rigid, rng, max_visible_fraction)
     q = densified_projection(moved, parents, cam)
     q = q + rng.normal(0.0, noise_px, q.shape)
     n_out = int(round(len(q) * outlier_fraction / max(1.0 - outlier_fraction, 1e-9)))
