@@ -100,8 +100,20 @@ def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator,
                     row[f"{label}_converged"] = res.converged
                     row[f"{label}_disagree_px"] = image_disagreement_px(
                         case.camera, P, par, res.transform, res.displacements_mm, case)
+                    row[f"{label}_depth_mm"] = _depth_error_mm(case, P, res)
                 rows.append(row)
     return rows
+
+
+def _depth_error_mm(case, P, res) -> float:
+    """Mean offset along the viewing direction of the registered nodes in view (at the true
+    pose) from their true places: a single view sees it only through the magnification."""
+    true_mm = se3.transform_points(case.T_true, P + case.displacements_true_mm)
+    est_mm = res.registered_points_mm(P)
+    m = case.camera.in_image(case.camera.project(true_mm))
+    to_cam = np.asarray(case.camera.world_to_cam) @ np.asarray(case.camera.ct_to_world)
+    axis = to_cam[2, :3] / np.linalg.norm(to_cam[2, :3])
+    return float(((est_mm - true_mm)[m] @ axis).mean()) if m.any() else float("nan")
 
 
 def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
@@ -273,6 +285,13 @@ def main() -> None:
         "each other, p99): unobservable in this view", f"{same.sum()}/{missed.sum()}")
     add("success: node error <= 1 px, or the same picture as the true pose",
         _rate(~missed | same))
+    depth = np.abs(col(rigid, "rigid_depth_mm"))
+    add("rigid: depth error of the nodes in view (mean offset along the viewing direction; "
+        "median of its absolute value, mm): successes / node failures / the failures that "
+        "draw the true picture",
+        f"{np.median(depth[~missed]):.1f} / {np.median(depth[missed]):.1f} / "
+        f"{np.median(depth[same]):.1f} (range {depth[same].min():.1f}-{depth[same].max():.1f})"
+        if same.any() and (~missed).any() else "n/a")
     fork = col(rigid, "fork_in_view").astype(bool)
     add("success: node error <= 1 px, trials whose window shows a fork (16 px inside) / "
         "the others", f"{_rate((~missed)[fork])} / {_rate((~missed)[~fork])}")
