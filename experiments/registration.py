@@ -2,16 +2,16 @@
 results/registration/registration.md.
 
 Part 1 (rigid): known perturbations (each translation component uniform in ±10 mm, each rotation
-component in ±10°) on the default phantom's five task views and procedural variants; 2D points = the
-true projected centerline densified to ~1 px, 0.5 px noise, 30 % clutter, a detector window that
-shows at most 60 % of the tree. Part 2 (non-rigid): the same with a smooth random deformation (peak
-5 mm), once anywhere on the tree and once centred on the vessels in view. Part 3 (lifting): oracle-
-driven simulator runs on the five tasks with respiratory (5 mm) and cardiac (5 %) motion; every
-frame is registered from the previous one (2D points = the moving projected centerline with noise; a
-rigid chain, used for the lifting, and a non-rigid chain, timed) and the rendered tip lifted both
-ways. The 3D tip error is the distance from the true tip (inside the lumen, off the centerline by up
-to a radius) to the lifted estimate (the centerline point moved onto the viewing ray; the centerline
-point itself is reported too), divided by the local radius.
+component in ±10°) on the default phantom's five task views and procedural variants; 2D points =
+the true projected centerline densified to ~1 px, 0.5 px noise, 30 % clutter, a detector window
+that shows at most 60 % of the tree. Part 2 (non-rigid): the same with a smooth random deformation
+(peak 5 mm), once anywhere on the tree and once centred on the vessels in view. Part 3 (lifting):
+oracle-driven simulator runs on the five tasks with respiratory (5 mm) and cardiac (5 %) motion;
+every frame is registered from the previous one (2D points = the moving projected centerline with
+noise; a rigid chain, used for the lifting, and a non-rigid chain, timed) and the rendered tip
+lifted both ways. The 3D tip error is the distance from the true tip (inside the lumen, off the
+centerline by up to a radius) to the lifted estimate (the centerline point moved onto the viewing
+ray; the centerline point itself is reported too), divided by the local radius.
 
     .venv/bin/python experiments/registration.py [--trials 4] [--variants 2] [--commands 60]
 """
@@ -80,7 +80,7 @@ def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator,
                 true_mm = se3.transform_points(case.T_true, P + case.displacements_true_mm)
                 forks = ph.tree.bifurcations
                 row = {"phantom": name, "task": task, "visible": case.visible_fraction,
-                       # A fork pins the slide along the vessels that one view cannot see.
+                       # Whether the window shows a fork, which a slide along one vessel moves.
                        "fork_in_view": bool(case.camera.in_image(
                            case.camera.project(true_mm[forks]), margin_px=16.0).any()),
                        "before_px": reprojection_error_px(case.camera, P, np.eye(4), Z, case),
