@@ -78,11 +78,10 @@ def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator,
                                  deform_in_view=in_view)
                 Z = np.zeros_like(P)
                 true_mm = se3.transform_points(case.T_true, P + case.displacements_true_mm)
-                forks = ph.tree.bifurcations
                 row = {"phantom": name, "task": task, "visible": case.visible_fraction,
                        # Whether the window shows a fork, which a slide along one vessel moves.
-                       "fork_in_view": bool(case.camera.in_image(
-                           case.camera.project(true_mm[forks]), margin_px=16.0).any()),
+                       "fork_in_view": bool(case.camera.in_image(case.camera.project(
+                           true_mm[ph.tree.bifurcations]), margin_px=16.0).any()),
                        "before_px": reprojection_error_px(case.camera, P, np.eye(4), Z, case),
                        "before_curve_px": curve_distance_px(case.camera, P, par, np.eye(4), Z,
                                                             case)}
@@ -100,18 +99,18 @@ def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator,
                     row[f"{label}_converged"] = res.converged
                     row[f"{label}_disagree_px"] = image_disagreement_px(
                         case.camera, P, par, res.transform, res.displacements_mm, case)
-                    row[f"{label}_depth_mm"] = _depth_error_mm(case, P, res)
+                    row[f"{label}_depth_mm"] = _depth_error_mm(case.camera, true_mm,
+                                                             res.registered_points_mm(P))
                 rows.append(row)
     return rows
 
 
-def _depth_error_mm(case, P, res) -> float:
-    """Mean offset along the viewing direction of the registered nodes in view (at the true
-    pose) from their true places: a single view sees it only through the magnification."""
-    true_mm = se3.transform_points(case.T_true, P + case.displacements_true_mm)
-    est_mm = res.registered_points_mm(P)
-    m = case.camera.in_image(case.camera.project(true_mm))
-    to_cam = np.asarray(case.camera.world_to_cam) @ np.asarray(case.camera.ct_to_world)
+def _depth_error_mm(camera, true_mm, est_mm) -> float:
+    """Mean offset along the viewing direction of the registered nodes ``est_mm`` from their
+    true places ``true_mm``, over the nodes in ``camera``'s view at the true pose: a single
+    view sees it only through the magnification."""
+    m = camera.in_image(camera.project(true_mm))
+    to_cam = np.asarray(camera.world_to_cam) @ np.asarray(camera.ct_to_world)
     axis = to_cam[2, :3] / np.linalg.norm(to_cam[2, :3])
     return float(((est_mm - true_mm)[m] @ axis).mean()) if m.any() else float("nan")
 
