@@ -63,13 +63,13 @@ def smooth_field(points_mm: Arr, rng: np.random.Generator, amplitude_mm: float,
     random centres near the points, scaled so the largest displacement is ``amplitude_mm``.
     ``within`` (N,) bool: draw the centres among those points only and take the largest
     displacement over them (the field still covers every point)."""
-    pool = points_mm if within is None or not within.any() else points_mm[within]
+    sel = within if within is not None and within.any() else slice(None)
+    pool = points_mm[sel]
     centres = pool[rng.integers(0, len(pool), n_centres)]
     vec = rng.normal(size=(n_centres, 3))
     d2 = ((points_mm[:, None, :] - centres[None]) ** 2).sum(-1)
     field = np.exp(-d2 / (2 * length_mm**2)) @ vec
-    norms = np.linalg.norm(field, axis=1)
-    peak = float(norms.max() if within is None or not within.any() else norms[within].max())
+    peak = float(np.linalg.norm(field[sel], axis=1).max())
     return field * (amplitude_mm / max(peak, 1e-12))
 
 
@@ -83,6 +83,12 @@ class Case:
     T_true: Arr
     displacements_true_mm: Arr
     visible_fraction: float
+
+
+def _shown_fraction(camera: Camera, window: Camera, moved: Arr) -> float:
+    """The share of the nodes ``moved`` has on ``camera``'s detector that ``window`` shows."""
+    n_full = int(camera.in_image(camera.project(moved)).sum())
+    return float(window.in_image(window.project(moved)).sum() / max(n_full, 1))
 
 
 def _window(camera: Camera, moved: Arr, rng: np.random.Generator,
@@ -100,7 +106,7 @@ def _window(camera: Camera, moved: Arr, rng: np.random.Generator,
             u0 = int(np.clip(pick[0] - size / 2, 0, W - size))
             v0 = int(np.clip(pick[1] - size / 2, 0, H - size))
             cam_try = crop_camera(camera, u0, v0, size, size)
-            f = float(cam_try.in_image(cam_try.project(moved)).sum() / vis.sum())
+            f = _shown_fraction(camera, cam_try, moved)
             if 0.3 <= f <= max_visible_fraction:
                 return cam_try, f
     return camera, 1.0
@@ -130,18 +136,19 @@ def make_case(points_mm: Arr, parents: NDArray[np.int64], camera: Camera,
         if deform_mm > 0 and not late else np.zeros_like(points_mm)
     moved = se3.transform_points(T, points_mm + r)
     cam, frac = _window(camera, moved, rng, max_visible_fraction)
-    rigid = moved
-    for attempt in range(20 if late else 0):
-        shown = cam.in_image(cam.project(rigid))
-        r = smooth_field(points_mm, rng, deform_mm, deform_length_mm, within=shown)
-        moved = se3.transform_points(T, points_mm + r)
-        vis = camera.in_image(camera.project(moved))
-        frac = float(cam.in_image(cam.project(moved)).sum() / max(int(vis.sum()), 1))
-        # The deformation moves nodes across the window's edge: another window until the
-        # deformed tree still shows 30 % to max_visible_fraction there (the last try stands).
-        if 0.3 <= frac <= max_visible_fraction or max_visible_fraction >= 1.0 or attempt == 19:
-            break
-        cam, frac = _window(camera, rigid, rng, max_visible_fraction)
+    if late:
+        rigid = moved
+        for attempt in range(20):
+            shown = cam.in_image(cam.project(rigid))
+            r = smooth_field(points_mm, rng, deform_mm, deform_length_mm, within=shown)
+            moved = se3.transform_points(T, points_mm + r)
+            frac = _shown_fraction(camera, cam, moved)
+            # The deformation moves nodes across the window's edge: another window until the
+            # deformed tree still shows 30 % to max_visible_fraction (the last try stands).
+            if 0.3 <= frac <= max_visible_fraction or max_visible_fraction >= 1.0 \
+                    or attempt == 19:
+                break
+            cam, frac = _window(camera, rigid, rng, max_visible_fraction)
     q = densified_projection(moved, parents, cam)
     q = q + rng.normal(0.0, noise_px, q.shape)
     n_out = int(round(len(q) * outlier_fraction / max(1.0 - outlier_fraction, 1e-9)))
