@@ -22,7 +22,7 @@ import argparse
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 # ruff: noqa: E402 (the imports below must follow the thread settings)
@@ -37,7 +37,7 @@ import numpy as np
 from vp3d.geometry import se3
 from vp3d.lifting import lift_tip, lift_tip_naive
 from vp3d.phantoms import default_phantom, false_intersections, generate_phantom, random_params
-from vp3d.registration import register
+from vp3d.registration import RegistrationParams, register
 from vp3d.registration.synthetic import (
     curve_distance_px,
     densified_projection,
@@ -101,8 +101,25 @@ def registration_trials(cfg: Config, deform_mm: float, rng: np.random.Generator,
                         case.camera, P, par, res.transform, res.displacements_mm, case)
                     row[f"{label}_depth_mm"] = _depth_error_mm(case.camera, true_mm,
                                                              res.registered_points_mm(P))
+                if deform_mm == 0.0:
+                    row.update(_from_truth(P, par, case))
                 rows.append(row)
     return rows
+
+
+def _from_truth(P, par, case) -> dict:
+    """The node error of a cold solve started at the true pose (no search), with the shipped
+    point-to-line last width and with the kernel sum there: what the objective itself allows
+    on these 2D points, whatever the search finds."""
+    out = {}
+    for label, line in (("truth", True), ("truth_kernel", False)):
+        prm = replace(RegistrationParams(), search_px=0.0, cold_residual_px=0.0,
+                      line_floor=line)
+        res = register(P, par, case.points_px, case.camera, init=case.T_true, nonrigid=False,
+                       params=prm)
+        out[f"{label}_px"] = reprojection_error_px(case.camera, P, res.transform,
+                                                   np.zeros_like(P), case)
+    return out
 
 
 def _depth_error_mm(camera, true_mm, est_mm) -> float:
@@ -277,6 +294,9 @@ def main() -> None:
     add("error after rigid, node / curve (median px)",
         f"{np.median(col(rigid, 'rigid_px')):.2f} / {np.median(col(rigid, 'rigid_curve_px')):.2f}")
     add("success: node error <= 1 px", _rate(col(rigid, "rigid_px") <= 1.0))
+    add("the same, a cold solve started at the true pose (no search; what the objective allows "
+        "on these 2D points): point-to-line last width (shipped) / kernel sum there",
+        f"{_rate(col(rigid, 'truth_px') <= 1.0)} / {_rate(col(rigid, 'truth_kernel_px') <= 1.0)}")
     add("success: curve error <= 1 px", _rate(col(rigid, "rigid_curve_px") <= 1.0))
     missed = col(rigid, "rigid_px") > 1.0
     same = missed & (col(rigid, "rigid_disagree_px") <= 1.0)

@@ -221,3 +221,34 @@ def test_a_slide_along_a_straight_vessel_draws_the_same_picture(setup):
         disagree = image_disagreement_px(cam, P, par, T, Z, case)
         assert node > 3.0
         assert (disagree < 0.3) == same, (shift, node, disagree)
+
+
+def test_the_point_to_line_last_width_slides_less_than_the_kernel_sum(setup):
+    """Started at the true pose (no search), the kernel sum's last width drifts along the
+    vessels toward denser 2D points; the point-to-line last width stays closer, in sum over
+    windows of the five task views (0.5 px noise, 30 % clutter, at most 60 % of the tree)."""
+    from dataclasses import replace
+
+    P, par, phantom = setup
+    rng = np.random.default_rng(11)
+    err = {True: [], False: []}
+    for task in range(1, 6):
+        cam = phantom.camera(phantom.task(task).view)
+        for _ in range(2):
+            case = make_case(P, par, cam, rng)
+            for line in (True, False):
+                prm = replace(RegistrationParams(), search_px=0.0, cold_residual_px=0.0,
+                              line_floor=line)
+                res = register(P, par, case.points_px, case.camera, init=case.T_true,
+                               nonrigid=False, params=prm)
+                err[line].append(reprojection_error_px(case.camera, P, res.transform,
+                                                       np.zeros_like(P), case))
+    assert np.sum(err[True]) < 0.8 * np.sum(err[False])
+    assert np.max(err[True]) < 1.5
+
+
+def test_new_parameters_are_checked():
+    for field, value in (("line_ratio", 1.5), ("line_ratio", 0.0), ("final_starts", 0),
+                         ("final_tol_px", -1.0)):
+        with pytest.raises(InputError, match=field):
+            RegistrationParams(**{field: value})

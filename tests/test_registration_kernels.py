@@ -1,11 +1,13 @@
-"""The compiled per-iteration sums of the registration equal their numpy formulation, and the
-grid neighbour search equals a k-d tree query."""
+"""The compiled per-iteration sums of the registration equal their numpy formulation, the
+point-to-line terms measure the distance across the 2D curve, and the grid neighbour search
+equals a k-d tree query."""
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from vp3d.registration.kernels import neighbours, point_terms, rigid_system, trial_energy
+from vp3d.registration.kernels import (line_energy, neighbours, point_terms, rigid_system,
+                                      trial_energy)
 
 
 @pytest.mark.parametrize("case", range(40))
@@ -80,7 +82,8 @@ def test_the_compiled_rigid_system_equals_its_numpy_formulation():
     idx = np.flatnonzero(rng.random(n_pts) < 0.8)
     sigma = 3.0
     dist, nb = neighbours(uv, idx, qs, 3 * sigma, 12)
-    keep, mass, b, S, P = point_terms(uv, X, idx, dist, nb, qs, ws, sigma, 0.001, K2, RA)
+    keep, mass, b, S, P, _ = point_terms(uv, X, idx, dist, nb, qs, ws, sigma, 0.001, K2, RA,
+                                         False, 0.3)
     H, g, c = rigid_system(S, b, P, z[idx[keep]])
     r_idx, r_mass, r_b, r_Hm, r_H, r_g, r_c = _reference(uv, X, z, idx, dist, nb, qs, ws, sigma,
                                                    0.001, K2, RA)
@@ -109,3 +112,61 @@ def test_the_compiled_rigid_system_equals_its_numpy_formulation():
                                        sigma)
     assert kernel == pytest.approx(want, rel=1e-12) and front
     assert step == pytest.approx(np.sqrt(((moved - uv[idx[keep]]) ** 2).sum(1).mean()))
+
+
+def _straight_case(offset_px):
+    """2D points every 0.5 px along the line v = 100 (u in [0, 60]) and three projected points:
+    on the line mid-way, on it 1 px from its end (the kernel pulls it back along the line) and
+    ``offset_px`` above it mid-way. A camera at 1000 mm, 1000 px focal length."""
+    u = np.arange(0.0, 60.0 + 1e-9, 0.5)
+    qs = np.stack([u, np.full_like(u, 100.0)], axis=1)
+    ws = np.ones(len(qs))
+    uv = np.array([[30.0, 100.0], [59.0, 100.0], [30.0, 100.0 + offset_px]])
+    K2 = np.array([[1000.0, 0.0], [0.0, 1000.0]])
+    X = np.column_stack([(uv - 256.0) / 1000.0 * 1000.0, np.full(3, 1000.0)])
+    return uv, X, qs, ws, K2, np.eye(3)
+
+
+def test_point_to_line_terms_keep_only_the_distance_across_the_curve():
+    uv, X, qs, ws, K2, RA = _straight_case(0.7)
+    idx = np.arange(3)
+    sigma = 1.5
+    dist, nb = neighbours(uv, idx, qs, 3 * sigma, 40)   # every point within 3 sigma
+    _, _, b_k, _, _, _ = point_terms(uv, X, idx, dist, nb, qs, ws, sigma, 0.001, K2, RA,
+                                     False, 0.3)
+    keep, _, b, S, _, line = point_terms(uv, X, idx, dist, nb, qs, ws, sigma, 0.001, K2, RA,
+                                         True, 0.3)
+    assert np.array_equal(keep, idx)
+    # The kernel pulls the point near the end along the line (toward the denser side) ...
+    assert b_k[1, 0] > 0.1 * line[1, 2]
+    # ... the point-to-line terms do not: no force along the line, anywhere.
+    assert np.allclose(b[:, 0], 0.0, atol=1e-9)
+    assert np.allclose(np.abs(line[:, 1]), 1.0)                        # normal = the v axis
+    beta = line[:, 3] * np.sign(line[:, 1])                            # signed along +v
+    assert np.allclose(beta, [0.0, 0.0, 0.7], atol=1e-9)
+    assert np.allclose(b[:, 1], line[:, 2] * line[:, 3] * line[:, 1])
+    # Its energy at the current projections is ½ Σ m β², and moving the off-line point onto
+    # the line brings it to zero.
+    R, t, tA, kc = np.eye(3), np.zeros(3), np.zeros(3), np.array([256.0, 256.0])
+    pts = X.copy()
+    e0, front, step = line_energy(pts, R, t, RA, tA, K2, kc, uv, line)
+    assert front and step == pytest.approx(0.0, abs=1e-9)
+    assert e0 == pytest.approx(0.5 * float(line[:, 2] @ line[:, 3] ** 2), rel=1e-12)
+    pts[2, 1] -= 0.7                                   # 0.7 px at 1000 mm, f = 1000 px
+    e1, _, _ = line_energy(pts, R, t, RA, tA, K2, kc, uv, line)
+    assert e1 == pytest.approx(0.0, abs=1e-12) and e0 > 0.1
+
+
+def test_a_point_at_a_crossing_holds_no_point_to_line_data():
+    u = np.arange(-6.0, 6.0 + 1e-9, 0.5)
+    qs = np.concatenate([np.stack([100 + u, np.full_like(u, 100.0)], 1),
+                         np.stack([np.full_like(u, 100.0), 100 + u], 1)])
+    uv = np.array([[100.3, 100.2]])
+    X = np.array([[(100.3 - 256.0), (100.2 - 256.0), 1000.0]])
+    K2 = np.array([[1000.0, 0.0], [0.0, 1000.0]])
+    dist, nb = neighbours(uv, np.arange(1), qs, 4.5, 40)
+    _, _, b, S, _, line = point_terms(uv, X, np.arange(1), dist, nb, qs, np.ones(len(qs)), 1.5,
+                                      0.001, K2, np.eye(3), True, 0.3)
+    assert line[0, 2] == 0.0 and np.allclose(b, 0.0)
+    mass = np.exp(-dist[np.isfinite(dist)] ** 2 / (2 * 1.5**2)).sum()
+    assert np.allclose(S[0].T @ S[0], 0.001 * mass * np.eye(2))      # the floor, isotropic

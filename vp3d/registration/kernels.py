@@ -17,19 +17,27 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["neighbours", "point_terms", "rigid_system", "trial_energy"]
+__all__ = ["line_energy", "neighbours", "point_terms", "rigid_system", "trial_energy"]
 
 
 @njit(cache=True, fastmath=False)
-def point_terms(uv, X, idx, dist, nb, qs, ws, sigma, floor_frac, K2, RA):
+def point_terms(uv, X, idx, dist, nb, qs, ws, sigma, floor_frac, K2, RA, to_line, line_ratio):
     """Per point of ``idx`` with kernel mass: the kernel terms of the data objective.
 
     Returns ``keep`` (the positions into ``idx`` of points with mass), ``mass`` (Σ_ij a_ij,
     a_ij = w_j exp(-d_ij² / 2σ²)), ``b`` (n_keep, 2) = Σ_j a_ij (uv_i - q_j), ``S`` (n_keep,
     2, 2) with SᵀS = the kernel Hessian Σ_j a_ij (I - e_ij e_ijᵀ / σ²) with its eigenvalues
-    floored at ``floor_frac`` Σ_j a_ij, and ``P`` (n_keep, 2, 3) = d uv / d (the point in the
-    CT frame) through the camera (``K2`` its 2 x 2 intrinsics, ``RA`` the rotation to the
-    camera frame; ``X`` the points in the camera frame)."""
+    floored at ``floor_frac`` Σ_j a_ij, ``P`` (n_keep, 2, 3) = d uv / d (the point in the CT
+    frame) through the camera (``K2`` its 2 x 2 intrinsics, ``RA`` the rotation to the camera
+    frame; ``X`` the points in the camera frame), and ``line`` (n_keep, 4) = (n_u, n_v, m, β):
+    the Hessian's principal direction n (across the curve), the weight m = Σ_j a_ij and the
+    signed distance β = n . (uv_i - the a-weighted mean of the q_j) of the point from the line
+    its neighbours lie on (:func:`line_energy`).
+
+    ``to_line``: the point-to-line terms instead (the data term ½ Σ_i m_i β_i²): ``b`` keeps
+    only its component along n, and a point whose Hessian's smaller eigenvalue exceeds
+    ``line_ratio`` times the larger (its neighbours lie on no line) gets m = 0, b = 0 and
+    the floored curvature."""
     n, k = nb.shape
     m = qs.shape[0]
     s2 = 1.0 / (sigma * sigma)
@@ -38,6 +46,7 @@ def point_terms(uv, X, idx, dist, nb, qs, ws, sigma, floor_frac, K2, RA):
     b = np.empty((n, 2))
     S = np.empty((n, 2, 2))
     P = np.empty((n, 2, 3))
+    line = np.empty((n, 4))
     fx, sk, fy = K2[0, 0], K2[0, 1], K2[1, 1]
     mass = 0.0
     n_keep = 0
@@ -70,6 +79,14 @@ def point_terms(uv, X, idx, dist, nb, qs, ws, sigma, floor_frac, K2, RA):
         s_2 = np.sqrt(max(tr - rad, floor))
         t = n_keep
         keep[t] = r
+        bn = bu * ct + bv * st
+        line[t, 0], line[t, 1], line[t, 2], line[t, 3] = ct, st, ai, bn / ai
+        if to_line:
+            bu, bv = bn * ct, bn * st
+            if tr - rad > line_ratio * (tr + rad):
+                line[t, 2] = 0.0
+                bu = bv = 0.0
+                s1 = s_2 = np.sqrt(floor)
         b[t, 0], b[t, 1] = bu, bv
         S[t, 0, 0], S[t, 0, 1] = s1 * ct, s1 * st
         S[t, 1, 0], S[t, 1, 1] = -s_2 * st, s_2 * ct
@@ -81,7 +98,7 @@ def point_terms(uv, X, idx, dist, nb, qs, ws, sigma, floor_frac, K2, RA):
             P[t, 0, col] = c0 * RA[0, col] + c1 * RA[1, col] + c2 * RA[2, col]
             P[t, 1, col] = d1 * RA[1, col] + d2 * RA[2, col]
         n_keep += 1
-    return keep[:n_keep], mass, b[:n_keep], S[:n_keep], P[:n_keep]
+    return keep[:n_keep], mass, b[:n_keep], S[:n_keep], P[:n_keep], line[:n_keep]
 
 
 @njit(cache=True, fastmath=False)
@@ -156,6 +173,34 @@ def trial_energy(pts, R, t, RA, tA, K2, kc, uv_old, nb, qs, ws, sigma):
                 continue
             du, dv = u - qs[q, 0], v - qs[q, 1]
             total += ws[q] * np.exp(-(du * du + dv * dv) * half)
+    return total, front, np.sqrt(moved / max(n, 1))
+
+
+@njit(cache=True, fastmath=False)
+def line_energy(pts, R, t, RA, tA, K2, kc, uv_old, line):
+    """A Levenberg-Marquardt trial of the point-to-line data term (:func:`trial_energy`'s
+    arguments, ``line`` from :func:`point_terms` at the projections ``uv_old``): returns
+    (½ Σ_i m_i (n_i . (uv_i - uv_old_i) + β_i)², whether every point stays in front of the
+    camera, the RMS image motion from ``uv_old``)."""
+    n = pts.shape[0]
+    total = 0.0
+    moved = 0.0
+    front = True
+    for i in range(n):
+        y0 = pts[i, 0] * R[0, 0] + pts[i, 1] * R[0, 1] + pts[i, 2] * R[0, 2] + t[0]
+        y1 = pts[i, 0] * R[1, 0] + pts[i, 1] * R[1, 1] + pts[i, 2] * R[1, 2] + t[1]
+        y2 = pts[i, 0] * R[2, 0] + pts[i, 1] * R[2, 1] + pts[i, 2] * R[2, 2] + t[2]
+        x0 = y0 * RA[0, 0] + y1 * RA[0, 1] + y2 * RA[0, 2] + tA[0]
+        x1 = y0 * RA[1, 0] + y1 * RA[1, 1] + y2 * RA[1, 2] + tA[1]
+        x2 = y0 * RA[2, 0] + y1 * RA[2, 1] + y2 * RA[2, 2] + tA[2]
+        if not x2 > 1e-6:
+            front = False
+        a0, a1 = x0 / x2, x1 / x2
+        du = a0 * K2[0, 0] + a1 * K2[0, 1] + kc[0] - uv_old[i, 0]
+        dv = a0 * K2[1, 0] + a1 * K2[1, 1] + kc[1] - uv_old[i, 1]
+        moved += du * du + dv * dv
+        e = line[i, 0] * du + line[i, 1] * dv + line[i, 3]
+        total += 0.5 * line[i, 2] * e * e
     return total, front, np.sqrt(moved / max(n, 1))
 
 

@@ -32,6 +32,10 @@ class RegistrationParams:
     ``truncate_sigmas`` ℓ, at most ``max_neighbours`` per projected point. Each point's 2 x 2
     curvature is the kernel Hessian with eigenvalues floored at ``curvature_floor`` times its
     kernel mass. Points within ``min(2 ℓ, border_max_px)`` of the image border hold no data.
+    ``line_floor``: at the last width of each rigid solve the data term is point-to-line (each
+    point's distance across the line its kernel neighbours lie on, weights fixed per
+    iteration), and a point whose neighbours lie on no line (the Hessian's smaller eigenvalue
+    above ``line_ratio`` times the larger: a fork, a crossing) holds no data there.
 
     Kernel width ℓ: a cold start (``init=None``) begins at the largest residual (each point in
     view to its nearest 2D point), a warm start at the ``warm_percentile`` residual (deviation
@@ -55,8 +59,10 @@ class RegistrationParams:
     by the two-sided score (fraction of 2D points within ``rank_tol_px`` of a projected node
     plus fraction of projected nodes within it of a 2D point); the first ``n_starts`` (more,
     up to ``max_starts``, while the best scores below ``accept_score``) refined to
-    ``select_sigma_px`` and the best by the two-sided score at ``select_tol_px`` kept
-    (``search_px = 0`` turns the search off). A warm start whose residual exceeds
+    ``select_sigma_px`` and ranked again by the two-sided score at ``select_tol_px``; the
+    first ``final_starts`` solved to the end (rigid, then non-rigid when asked) and the one
+    with the best two-sided score at ``final_tol_px`` kept (``search_px = 0`` turns the
+    search off). A warm start whose residual exceeds
     ``warm_shift_px`` at its ``warm_shift_percentile`` (the median by default: a motion moves
     most points, while merged or missing vessels put outliers in the tail) first takes one FFT
     shift; one whose median residual exceeds
@@ -83,6 +89,8 @@ class RegistrationParams:
     truncate_sigmas: float = 3.0
     max_neighbours: int = 12
     curvature_floor: float = 0.001
+    line_floor: bool = True
+    line_ratio: float = 0.3
     border_max_px: float = 16.0
     sigma_min_px: float = 1.5
     sigma_max_px: float = 64.0
@@ -108,7 +116,9 @@ class RegistrationParams:
     search_rot_deg: float = 8.0
     search_inplane_deg: float = 8.0
     rank_tol_px: float = 8.0
-    n_starts: int = 3
+    n_starts: int = 6
+    final_starts: int = 3
+    final_tol_px: float = 1.0
     max_starts: int = 9
     accept_score: float = 1.65
     select_sigma_px: float = 4.0
@@ -126,10 +136,11 @@ class RegistrationParams:
                     "max_rms_px", "border_max_px", "search_sigma_px", "search_cell_px",
                     "halve_every", "max_neighbours", "max_iterations", "warm_max_iterations",
                     "max_floor_iterations", "n_starts", "max_starts", "select_sigma_px",
-                    "select_tol_px", "rank_tol_px", "ctrl_spacing_mm", "curvature_floor"}
+                    "select_tol_px", "rank_tol_px", "ctrl_spacing_mm", "curvature_floor",
+                    "final_starts", "final_tol_px", "line_ratio"}
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name == "release_init":
+            if f.name in ("release_init", "line_floor"):
                 continue
             if not isinstance(value, (int, float)) or isinstance(value, bool) \
                     or not np.isfinite(value):
@@ -138,8 +149,9 @@ class RegistrationParams:
                 raise InputError(f"must be > 0, got {value}", field=f.name)
             if value < 0:
                 raise InputError(f"must be >= 0, got {value}", field=f.name)
-        if self.curvature_floor > 1:
-            raise InputError("must be in (0, 1]", field="curvature_floor")
+        for name in ("curvature_floor", "line_ratio"):
+            if getattr(self, name) > 1:
+                raise InputError("must be in (0, 1]", field=name)
         for name in ("warm_percentile", "warm_shift_percentile"):
             if getattr(self, name) > 100:
                 raise InputError("must be in [0, 100]", field=name)

@@ -21,13 +21,25 @@ than the isotropic IRLS weight (point-to-point, ``curvature_floor = 1``) in the 
 curve barely observes (out-of-plane rotation, sliding along vessels). The depth (the scale of
 the projection) still converges slowly; hence the tight stopping tolerances.
 
+Point-to-line at the last width: the kernel sum also pulls every point along its curve toward
+where the 2D points are denser (a fork, a crossing, clutter, the end of a vessel the border
+cuts), and with next to no curvature along the curve that pull becomes a slide. At the last
+width of each rigid solve the data term is therefore each point's squared distance across the
+line its kernel neighbours lie on (IRLS: the lines and weights fixed per iteration); points
+whose neighbours lie on no line hold no data there. Started at the true pose of the 60 rigid
+trials of ``experiments/registration.py``, the kernel floor ends more than 1 px (node error)
+off in 10, the point-to-line floor in 4. The non-rigid refinement keeps the kernel sum (its
+tangential regulariser already holds the slide).
+
 Speed: the data term uses the nodes subsampled to about ``data_spacing_mm`` (the tree has ~1 mm
 spacing), only those in view, and the 2D points merged on a grid of about ℓ/2 px while ℓ is
 wide; Δ(i) comes from one grid query per iteration (the per-point sums are compiled,
 :mod:`vp3d.registration.kernels`). A cold start first scores rotation
-hypotheses x all image shifts by FFT (:mod:`vp3d.registration.search`) and refines the best
-few to ``select_sigma_px``, keeping the best by a two-sided score; a warm start after a large
-motion takes one FFT shift. The solver is :mod:`vp3d.registration.solver`.
+hypotheses x all image shifts by FFT (:mod:`vp3d.registration.search`), refines the best
+few to ``select_sigma_px``, solves the best ``final_starts`` of those to the end and keeps the
+one with the best two-sided score at ``final_tol_px`` (at 4 px most wrong poses tie with the
+right one); a warm start after a large motion takes one FFT shift. The solver is
+:mod:`vp3d.registration.solver`.
 """
 
 from __future__ import annotations
@@ -149,23 +161,31 @@ def register(points_mm: ArrayLike, parents: ArrayLike, points_px: ArrayLike, cam
                                   prm.sigma_max_px))
         else:
             T = T0_warm
-    T_anchor = T if cold else None
-    T, dc, it, sigma, done = s.anneal(T, None, sigma, prm.sigma_min_px, lam1,
-                                      prm.max_iterations if cold else prm.warm_max_iterations,
-                                      T0=T_anchor, rigid_only=True)
-    iters += it
-    if nonrigid:
-        # The displacements refine a converged rigid pose (jointly with it): solved together
-        # from the start, the weakly held displacements slow the rigid convergence.
-        # Warm: the displacements start from the previous frame's, so the refinement stays
-        # at the finest width (a wide kernel would re-bias the pose along the depth).
-        start = max(prm.nonrigid_sigma_px, sigma) if cold else sigma
-        T, dc, it, sigma, done = s.anneal(T, None, start,
-                                          prm.sigma_min_px, lam1,
-                                          prm.nonrigid_iterations if cold
-                                          else prm.warm_nonrigid_iterations,
-                                          T0=T_anchor)
+    starts = s.candidates[:prm.final_starts] if cold and s.candidates else [T]
+    best = None
+    for Ts in starts:
+        T_anchor = Ts if cold else None
+        s.act = None
+        Tr, dc, it, sig, done = s.anneal(Ts, None, sigma, prm.sigma_min_px, lam1,
+                                         prm.max_iterations if cold else prm.warm_max_iterations,
+                                         T0=T_anchor, rigid_only=True)
         iters += it
+        if nonrigid:
+            # The displacements refine a converged rigid pose (jointly with it): solved
+            # together from the start, the weakly held displacements slow the rigid
+            # convergence. Warm: the displacements start from the previous frame's, so the
+            # refinement stays at the finest width (a wide kernel would re-bias the pose
+            # along the depth).
+            Tr, dc, it, sig, done = s.anneal(Tr, None, max(prm.nonrigid_sigma_px, sig)
+                                             if cold else sig, prm.sigma_min_px, lam1,
+                                             prm.nonrigid_iterations if cold
+                                             else prm.warm_nonrigid_iterations, T0=T_anchor)
+            iters += it
+        score = s.two_sided_score(Tr, prm.final_tol_px, s.displacements(dc)) \
+            if len(starts) > 1 else 0.0
+        if best is None or score > best[0]:
+            best = (score, Tr, dc, sig, done, s.act, s.Bd)
+    _, T, dc, sigma, done, s.act, s.Bd = best
     status = "ok" if done else f"ok (stopped at the iteration limit, {prm.max_iterations})"
     return s.result(T, dc, r0, p, iters, sigma, status)
 

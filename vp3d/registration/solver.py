@@ -9,7 +9,8 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from vp3d.geometry import Camera, se3
-from vp3d.registration.kernels import neighbours, point_terms, rigid_system, trial_energy
+from vp3d.registration.kernels import (line_energy, neighbours, point_terms, rigid_system,
+                                      trial_energy)
 from vp3d.registration.nonrigid import Deformation
 from vp3d.registration.params import RegistrationParams, RegistrationResult
 from vp3d.registration.search import ShiftSearch, rotation_hypotheses
@@ -82,6 +83,7 @@ class Solver:
         self.raw_tree = cKDTree(q) if len(q) else None
         self.Bd: Arr | None = None      # (n_data, n_active) interpolation, once non-rigid
         self.act: NDArray[np.int64] | None = None
+        self.candidates: list[Arr] = []   # the global start's refined poses, best first
 
     def cam_points(self, T: Arr, rd: Arr) -> tuple[Arr, Arr]:
         z = (self.pd + rd) @ T[:3, :3].T + T[:3, 3]
@@ -128,7 +130,8 @@ class Solver:
         # score is one-sided), refine the best ``n_starts``, and more while none is good.
         ranked = sorted(((self.two_sided_score(Th, prm.rank_tol_px), i, Th)
                          for i, (_, Th) in enumerate(scored)), key=lambda x: (-x[0], x[1]))
-        best, best_score, total = T, -np.inf, 0
+        best_score, total = -np.inf, 0
+        refined = []
         for k, (_, _, Th) in enumerate(ranked[:prm.max_starts]):
             if k >= prm.n_starts and best_score >= prm.accept_score:
                 break
@@ -137,17 +140,26 @@ class Solver:
                                             T0=Th, stop_at_floor=True, rigid_only=True)
             total += it
             sc = self.two_sided_score(Tr, prm.select_tol_px)
-            if sc > best_score:
-                best, best_score = Tr, sc
-        return best, total
+            refined.append((sc, k, Tr))
+            best_score = max(best_score, sc)
+        refined.sort(key=lambda x: (-x[0], x[1]))
+        self.candidates = [Tr for _, _, Tr in refined]
+        return (self.candidates[0] if refined else T), total
 
-    def two_sided_score(self, T: Arr, tol_px: float) -> float:
+    def displacements(self, dc: Arr | None) -> Arr:
+        """The displacements (N, 3) of every node: ``r0`` plus the active control points'."""
+        if dc is None or self.act is None:
+            return self.r0
+        return self.r0 + np.asarray(self.model.B[:, self.act] @ dc)
+
+    def two_sided_score(self, T: Arr, tol_px: float, r: Arr | None = None) -> float:
         """Fraction of the 2D point weight within ``tol_px`` of a projected node plus the
         fraction of the projected nodes in view within ``tol_px`` of a 2D point. The kernel sum
         alone prefers poses that fold several vessels onto one 2D curve or pull vessels from
         outside the view onto clutter; a right pose both explains the 2D points and leaves few
         projected nodes in view unexplained."""
-        uv = self.camera.project(se3.transform_points(T, self.p + self.r0))
+        r = self.r0 if r is None else r
+        uv = self.camera.project(se3.transform_points(T, self.p + r))
         view = self.camera.in_image(uv)
         if view.sum() < 3:
             return -np.inf
@@ -202,8 +214,13 @@ class Solver:
             qs, ws = self.targets.level(sigma)
             dist, nb = neighbours(uv, idx, qs, prm.truncate_sigmas * sigma,
                                   min(prm.max_neighbours, len(qs)))
-            keep, mass, bi, Sq, P = point_terms(uv, X, idx, dist, nb, qs, ws, sigma,
-                                                prm.curvature_floor, self.K2, self.RA)
+            # The last width of a rigid solve is point-to-line: the kernel sum also pulls each
+            # point along its curve toward denser 2D points (forks, crossings, clutter, the
+            # ends the border cuts), and the near-zero curvature along it makes that a slide.
+            to_line = prm.line_floor and at_floor and not nonrigid
+            keep, mass, bi, Sq, P, line = point_terms(uv, X, idx, dist, nb, qs, ws, sigma,
+                                                      prm.curvature_floor, self.K2, self.RA,
+                                                      to_line, prm.line_ratio)
             idx, nb = idx[keep], nb[keep]
             n = len(idx)
             if n < 3:
@@ -221,7 +238,10 @@ class Solver:
             xi0 = _log(Cm_inv @ T @ T0_inv @ Cm)                         # E_init = ||xi0+d||^2
             Hd[:6, :6] += 2 * lam * np.eye(6)
             g[:6] += 2 * lam * xi0
-            f_cur = -sigma**2 * mass + lam * float(xi0 @ xi0)
+            if to_line:
+                f_cur = 0.5 * float(line[:, 2] @ line[:, 3] ** 2) + lam * float(xi0 @ xi0)
+            else:
+                f_cur = -sigma**2 * mass + lam * float(xi0 @ xi0)
             if use_nr:
                 dvec = dc.T.reshape(-1)
                 Hd[6:, 6:] += 2 * prm.lambda_reg * self.Rc
@@ -240,10 +260,15 @@ class Solver:
                 if use_nr:
                     dc_new = dc + x[6:].reshape(3, -1).T
                     pts_i = base + self.Bd[idx] @ dc_new
-                kernel, front, moved = trial_energy(pts_i, T_new[:3, :3], T_new[:3, 3],
-                                                    self.RA, self.tA, self.K2, self.kc,
-                                                    uv_idx, nb, qs, ws, sigma)
-                f_new = -sigma**2 * kernel
+                if to_line:
+                    f_new, front, moved = line_energy(pts_i, T_new[:3, :3], T_new[:3, 3],
+                                                      self.RA, self.tA, self.K2, self.kc,
+                                                      uv_idx, line)
+                else:
+                    kernel, front, moved = trial_energy(pts_i, T_new[:3, :3], T_new[:3, 3],
+                                                        self.RA, self.tA, self.K2, self.kc,
+                                                        uv_idx, nb, qs, ws, sigma)
+                    f_new = -sigma**2 * kernel
                 xi_new = _log(Cm_inv @ T_new @ T0_inv @ Cm)
                 f_new += lam * float(xi_new @ xi_new)
                 if use_nr:
