@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from vp3d.registration.kernels import (line_energy, neighbours, point_terms, rigid_system,
-                                      trial_energy)
+from vp3d.registration.kernels import (
+    line_energy,
+    neighbours,
+    point_terms,
+    rigid_system,
+    trial_energy,
+)
 
 
 @pytest.mark.parametrize("case", range(40))

@@ -9,8 +9,13 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from vp3d.geometry import Camera, se3
-from vp3d.registration.kernels import (line_energy, neighbours, point_terms, rigid_system,
-                                      trial_energy)
+from vp3d.registration.kernels import (
+    line_energy,
+    neighbours,
+    point_terms,
+    rigid_system,
+    trial_energy,
+)
 from vp3d.registration.nonrigid import Deformation
 from vp3d.registration.params import RegistrationParams, RegistrationResult
 from vp3d.registration.search import ShiftSearch, rotation_hypotheses
