@@ -382,9 +382,10 @@ def test_ct_to_world_is_applied_first() -> None:
     np.testing.assert_allclose(cam.project(ct_pts),
                                plain.project(se3.transform_points(ct_to_world, ct_pts)),
                                atol=1e-9)
-    # The source in CT coordinates maps to the source in the world.
-    np.testing.assert_allclose(se3.transform_points(ct_to_world, cam.source_mm),
+    # The source in CT coordinates maps to the source in the world, which the CT leaves.
+    np.testing.assert_allclose(se3.transform_points(ct_to_world, cam.source_ct_mm),
                                plain.source_mm, atol=1e-9)
+    np.testing.assert_allclose(cam.source_mm, plain.source_mm, atol=1e-9)
 
 
 def test_camera_does_not_freeze_the_callers_arrays() -> None:
@@ -459,3 +460,22 @@ def test_the_source_in_ct_coordinates_maps_to_the_world_source():
                                  ct_to_world=ct_to_world)
     back = ct_to_world[:3, :3] @ camera.source_ct_mm + ct_to_world[:3, 3]
     assert back == pytest.approx(camera.source_mm)
+
+
+def test_source_and_rays_with_a_ct_to_world_transform():
+    """With a CT that is not the world (a real C-arm's registration), ``source_mm`` and
+    ``rays`` are in world coordinates and ``source_ct_mm`` in CT coordinates."""
+    cam0 = Camera.from_carm(sid_mm=1000.0, sod_mm=700.0, pixel_mm=0.3, size_px=(512, 512),
+                            primary_deg=30.0, secondary_deg=10.0)
+    ct_to_world = se3.from_rt(se3.exp(np.array([0.0, 0.0, 0.0, 0.1, 0.2, 0.3]))[:3, :3],
+                              np.array([10.0, -20.0, 30.0]))
+    cam = dataclasses.replace(cam0, ct_to_world=ct_to_world)
+    assert np.allclose(se3.transform_points(cam.world_to_cam, cam.source_mm[None]), 0.0,
+                       atol=1e-9)
+    assert np.allclose(cam.to_cam(cam.source_ct_mm[None]), 0.0, atol=1e-9)
+    p_ct = np.array([[5.0, 12.0, -8.0], [-30.0, 4.0, 20.0]])
+    p_world = se3.transform_points(ct_to_world, p_ct)
+    d = cam.rays(cam.project(p_ct))
+    want = (p_world - cam.source_mm) / np.linalg.norm(p_world - cam.source_mm, axis=1,
+                                                     keepdims=True)
+    assert np.allclose(d, want, atol=1e-9)

@@ -226,3 +226,23 @@ def test_pilot_claims_arrival_only_where_the_task_view_shows_it(phantom):
         frame = Frame(image=np.zeros((512, 512), np.float32), camera=camera, t_s=0.0)
         visible[number] = pilot._reach_visible(frame)
     assert visible == {1: True, 2: True, 3: False, 4: True, 5: True}
+
+
+def test_the_tip_estimate_lies_on_the_ray_when_the_ct_is_not_the_world(crossing):
+    """A C-arm calibration registers the CT into its world (``ct_to_world``): the estimate
+    moves onto the viewing ray in the CT frame all the same."""
+    import dataclasses
+
+    from vp3d.geometry import se3
+
+    tree, cam0, a_nodes, _ = crossing
+    ct_to_world = se3.from_rt(se3.exp(np.array([0.0, 0.0, 0.0, 0.05, -0.1, 0.08]))[:3, :3],
+                              np.array([6.0, -4.0, 9.0]))
+    cam = dataclasses.replace(cam0, ct_to_world=ct_to_world)
+    node = int(a_nodes[20])
+    true_tip = tree.points_mm[node] + np.array([0.0, 0.0, 2.0])
+    tip_px = cam.project(true_tip)
+    lifted = lift_tip(tip_px, tree, cam, None, previous_node=int(a_nodes[18]))
+    assert lifted.node in set(a_nodes.tolist())
+    assert np.allclose(cam.project(lifted.tip_mm), tip_px, atol=1e-6)
+    assert np.linalg.norm(lifted.tip_mm - lifted.point_mm) <= 3.0 + 1e-9

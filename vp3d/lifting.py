@@ -343,12 +343,12 @@ def lift_tip_naive(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
 def along_ambiguity_mm(camera: Camera, point_mm: ArrayLike, direction: ArrayLike,
                        radius_mm: float) -> float:
     """How far along a vessel one image position leaves the tip: at ``point_mm`` on a vessel of
-    radius ``radius_mm`` whose axis runs along ``direction`` (both in the camera's frame), a
+    radius ``radius_mm`` whose axis runs along ``direction`` (both in the CT frame), a
     tip anywhere across the lumen projects up to ``radius_mm * tan(inclination)`` along the
     projected axis, the inclination being the axis's angle to the image plane (normal to the
     ray through the point). 0 for a vessel in the image plane, inf for one along the ray."""
     d = np.asarray(direction, np.float64)
-    ray = np.asarray(point_mm, np.float64) - camera.source_mm
+    ray = np.asarray(point_mm, np.float64) - camera.source_ct_mm
     sin = abs(float(d @ ray)) / max(float(np.linalg.norm(d) * np.linalg.norm(ray)), 1e-12)
     cos = float(np.sqrt(max(1.0 - sin * sin, 0.0)))
     return float(radius_mm) * sin / cos if cos > 1e-9 else float("inf")

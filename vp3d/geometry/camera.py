@@ -101,19 +101,18 @@ class Camera:
     @property
     def source_mm(self) -> Mat:
         """The X-ray source position in world coordinates (3,)."""
-        return se3.inverse(self.world_to_image)[:3, 3]
+        return se3.inverse(self.world_to_cam)[:3, 3]
 
     @property
     def source_ct_mm(self) -> Mat:
         """The X-ray source position in CT coordinates (3,)."""
-        to_ct = np.linalg.inv(self.ct_to_world)
-        return to_ct[:3, :3] @ self.source_mm + to_ct[:3, 3]
+        return se3.inverse(self.world_to_image)[:3, 3]
 
     def rays(self, pixels: ArrayLike) -> Mat:
         """Unit directions (N, 3) in world coordinates from the source through pixels (N, 2)."""
         uv = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
         d_cam = np.concatenate([uv, np.ones((len(uv), 1))], axis=1) @ np.linalg.inv(self.K).T
-        d = d_cam @ se3.inverse(self.world_to_image)[:3, :3].T
+        d = d_cam @ se3.inverse(self.world_to_cam)[:3, :3].T
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
     def in_image(self, pixels: ArrayLike, margin_px: float = 0.0) -> NDArray[np.bool_]:
