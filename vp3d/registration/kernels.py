@@ -142,6 +142,20 @@ def rigid_system(S, b, P, zk):
     return H, g, c
 
 
+@njit(cache=True, fastmath=False, inline="always")
+def _moved_pixel(pts, i, R, t, RA, tA, K2, kc):
+    """Point ``i`` of ``pts`` (CT frame) moved by (``R``, ``t``) and projected: (u, v, its
+    depth in the camera frame)."""
+    y0 = pts[i, 0] * R[0, 0] + pts[i, 1] * R[0, 1] + pts[i, 2] * R[0, 2] + t[0]
+    y1 = pts[i, 0] * R[1, 0] + pts[i, 1] * R[1, 1] + pts[i, 2] * R[1, 2] + t[1]
+    y2 = pts[i, 0] * R[2, 0] + pts[i, 1] * R[2, 1] + pts[i, 2] * R[2, 2] + t[2]
+    x0 = y0 * RA[0, 0] + y1 * RA[0, 1] + y2 * RA[0, 2] + tA[0]
+    x1 = y0 * RA[1, 0] + y1 * RA[1, 1] + y2 * RA[1, 2] + tA[1]
+    x2 = y0 * RA[2, 0] + y1 * RA[2, 1] + y2 * RA[2, 2] + tA[2]
+    a0, a1 = x0 / x2, x1 / x2
+    return a0 * K2[0, 0] + a1 * K2[0, 1] + kc[0], a0 * K2[1, 0] + a1 * K2[1, 1] + kc[1], x2
+
+
 @njit(cache=True, fastmath=False)
 def trial_energy(pts, R, t, RA, tA, K2, kc, uv_old, nb, qs, ws, sigma):
     """A Levenberg-Marquardt trial: the points ``pts`` (n, 3, CT frame) moved by (``R``,
@@ -155,17 +169,9 @@ def trial_energy(pts, R, t, RA, tA, K2, kc, uv_old, nb, qs, ws, sigma):
     moved = 0.0
     front = True
     for i in range(n):
-        y0 = pts[i, 0] * R[0, 0] + pts[i, 1] * R[0, 1] + pts[i, 2] * R[0, 2] + t[0]
-        y1 = pts[i, 0] * R[1, 0] + pts[i, 1] * R[1, 1] + pts[i, 2] * R[1, 2] + t[1]
-        y2 = pts[i, 0] * R[2, 0] + pts[i, 1] * R[2, 1] + pts[i, 2] * R[2, 2] + t[2]
-        x0 = y0 * RA[0, 0] + y1 * RA[0, 1] + y2 * RA[0, 2] + tA[0]
-        x1 = y0 * RA[1, 0] + y1 * RA[1, 1] + y2 * RA[1, 2] + tA[1]
-        x2 = y0 * RA[2, 0] + y1 * RA[2, 1] + y2 * RA[2, 2] + tA[2]
-        if not x2 > 1e-6:
+        u, v, z = _moved_pixel(pts, i, R, t, RA, tA, K2, kc)
+        if not z > 1e-6:
             front = False
-        a0, a1 = x0 / x2, x1 / x2
-        u = a0 * K2[0, 0] + a1 * K2[0, 1] + kc[0]
-        v = a0 * K2[1, 0] + a1 * K2[1, 1] + kc[1]
         moved += (u - uv_old[i, 0]) ** 2 + (v - uv_old[i, 1]) ** 2
         for j in range(k):
             q = nb[i, j]
@@ -187,17 +193,10 @@ def line_energy(pts, R, t, RA, tA, K2, kc, uv_old, line):
     moved = 0.0
     front = True
     for i in range(n):
-        y0 = pts[i, 0] * R[0, 0] + pts[i, 1] * R[0, 1] + pts[i, 2] * R[0, 2] + t[0]
-        y1 = pts[i, 0] * R[1, 0] + pts[i, 1] * R[1, 1] + pts[i, 2] * R[1, 2] + t[1]
-        y2 = pts[i, 0] * R[2, 0] + pts[i, 1] * R[2, 1] + pts[i, 2] * R[2, 2] + t[2]
-        x0 = y0 * RA[0, 0] + y1 * RA[0, 1] + y2 * RA[0, 2] + tA[0]
-        x1 = y0 * RA[1, 0] + y1 * RA[1, 1] + y2 * RA[1, 2] + tA[1]
-        x2 = y0 * RA[2, 0] + y1 * RA[2, 1] + y2 * RA[2, 2] + tA[2]
-        if not x2 > 1e-6:
+        u, v, z = _moved_pixel(pts, i, R, t, RA, tA, K2, kc)
+        if not z > 1e-6:
             front = False
-        a0, a1 = x0 / x2, x1 / x2
-        du = a0 * K2[0, 0] + a1 * K2[0, 1] + kc[0] - uv_old[i, 0]
-        dv = a0 * K2[1, 0] + a1 * K2[1, 1] + kc[1] - uv_old[i, 1]
+        du, dv = u - uv_old[i, 0], v - uv_old[i, 1]
         moved += du * du + dv * dv
         e = line[i, 0] * du + line[i, 1] * dv + line[i, 3]
         total += 0.5 * line[i, 2] * e * e

@@ -130,10 +130,10 @@ def register(points_mm: ArrayLike, parents: ArrayLike, points_px: ArrayLike, cam
                               prm.ctrl_spacing_mm) if nonrigid else None
     s = Solver(p, r0, q, w, camera, prm, model, sub)
     if len(q) == 0:
-        return s.result(T, None, r0, p, 0, 0.0, "no 2D points")
+        return s.result(T, None, 0, 0.0, "no 2D points")
     uv, view = s.project(T, s.rd0)
     if view.sum() < min(prm.min_points_in_view, len(sub)):
-        return s.result(T, None, r0, p, 0, 0.0,
+        return s.result(T, None, 0, 0.0,
                         f"only {int(view.sum())} points project into the image")
     d0, _ = s.raw_tree.query(uv[view])
     if not cold and float(np.median(d0)) > prm.cold_residual_px:
@@ -187,6 +187,6 @@ def register(points_mm: ArrayLike, parents: ArrayLike, points_px: ArrayLike, cam
             best = (score, Tr, dc, sig, done, s.act, s.Bd)
     _, T, dc, sigma, done, s.act, s.Bd = best
     status = "ok" if done else f"ok (stopped at the iteration limit, {prm.max_iterations})"
-    return s.result(T, dc, r0, p, iters, sigma, status)
+    return s.result(T, dc, iters, sigma, status)
 
 

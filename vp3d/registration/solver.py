@@ -344,16 +344,14 @@ class Solver:
     def _reg_energy(self, dvec: Arr) -> float:
         return self.E0 + 2.0 * float(self.g0 @ dvec) + float(dvec @ (self.Rc @ dvec))
 
-    def result(self, T: Arr, dc: Arr | None, r0: Arr, p: Arr, iterations: int, sigma: float,
+    def result(self, T: Arr, dc: Arr | None, iterations: int, sigma: float,
                status: str) -> RegistrationResult:
         """The divergence test on the final pose (over the data nodes), and the result."""
         prm = self.prm
-        r = np.array(r0)
-        if dc is not None and self.act is not None:
-            r = r + np.asarray(self.model.B[:, self.act] @ dc)
+        r = np.array(self.displacements(dc))
         uv, view = self.project(T, r[self.sub])
         n_view = int(self.camera.in_image(self.camera.project(
-            se3.transform_points(T, p + r))).sum())
+            se3.transform_points(T, self.p + r))).sum())
         ratio, rms = 0.0, float("inf")
         if view.any() and self.raw_tree is not None:
             d, _ = self.raw_tree.query(uv[view], distance_upper_bound=4 * prm.inlier_px)
