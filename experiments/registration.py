@@ -45,7 +45,7 @@ from vp3d.registration.synthetic import (
     make_case,
     reprojection_error_px,
 )
-from vp3d.tip_filter import TipFilter
+from vp3d.tip_filter import FilterParams, TipFilter
 
 
 @dataclass(frozen=True)
@@ -166,6 +166,8 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
         prev = None
         sent_mm = 0.0
         belief = TipFilter(tree)   # the pilot's default lifting
+        # The same with a side branch's stretch inside its parent counted as no travel.
+        belief0 = TipFilter(tree, FilterParams(ostium_travel=0.0))
         k = 0
         try:
             for k in range(cfg.commands):
@@ -204,6 +206,7 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                 c0 = time.process_time()
                 fil = belief.update(tip_px, cam, res, sent_mm)
                 times["filter_cpu_ms"].append(1e3 * (time.process_time() - c0))
+                fil0 = belief0.update(tip_px, cam, res, sent_mm)
                 nai = lift_tip_naive(tip_px, tree, cam, res)
                 prev = con.node
                 near = bool(len(fi_px)) and float(
@@ -222,6 +225,8 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                     "junction_r": _junction_r(tree, truth_node, int(fil.node), sim.tip_mm),
                     "truth_branch": sim.branch_id, "constrained_branch": con.branch_id,
                     "naive_branch": nai.branch_id, "filter_branch": fil.branch_id,
+                    "filter0_branch": fil0.branch_id,
+                    "filter0_err_r": float(np.linalg.norm(fil0.tip_mm - sim.tip_mm)) / radius,
                     "registered": res.converged,
                     "filter_err_r": float(np.linalg.norm(fil.tip_mm - sim.tip_mm)) / radius,
                     "constrained_err_r": float(np.linalg.norm(con.tip_mm - sim.tip_mm)) / radius,
@@ -352,6 +357,11 @@ def main() -> None:
     add("deformed in view: median non-rigid / median rigid-only curve error", f"{ratio_view:.2f}")
     add("deformed in view: trials where non-rigid <= half rigid (curve)",
         _rate(col(in_view, "nonrigid_curve_px") <= 0.5 * col(in_view, "rigid_curve_px")))
+    big_view = col(in_view, "rigid_curve_px") >= 2.0 * floor
+    add(f"deformed in view: trials where non-rigid <= half rigid (curve), of those whose "
+        f"rigid-only error is at least twice the floor ({2.0 * floor:.2f} px)",
+        _rate((col(in_view, "nonrigid_curve_px")
+               <= 0.5 * col(in_view, "rigid_curve_px"))[big_view]))
     add("deformed in view: trials where non-rigid < rigid (curve)",
         _rate(col(in_view, "nonrigid_curve_px") < col(in_view, "rigid_curve_px")))
     add("cold rigid + non-rigid time, cpu / wall (median ms)",
@@ -397,6 +407,11 @@ def main() -> None:
             "constrained", f"{_rate((fb == tb)[wrong])} / {_rate((cb == tb)[wrong])}")
         fe = col(frames, "filter_err_r")
         add("3D tip error <= local radius, filter (tip on the viewing ray)", _rate(fe <= 1.0))
+        f0 = np.array([f["filter0_branch"] for f in frames])
+        add("the filter with a side branch's stretch inside its parent counted as no travel "
+            "(FilterParams.ostium_travel 0; not the default, see its docstring): correct "
+            "branch; 3D tip error <= local radius",
+            f"{_rate(f0 == tb)}; {_rate(col(frames, 'filter0_err_r') <= 1.0)}")
         add("3D tip error <= local radius, filter, per task (tasks in order)",
             " / ".join(f"{(fe <= 1.0)[tasks == t].sum()} of {(tasks == t).sum()}"
                        for t in sorted(set(tasks.tolist()))))

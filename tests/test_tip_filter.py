@@ -62,6 +62,55 @@ def test_retraction_retraces_and_advance_does_not_go_far_back(end_on):
     assert depth[ahead > 0].min() >= depth[a_nodes[20]] - f.params.back_slack_mm - 1e-9
 
 
+def _oblique():
+    """A trunk of radius 8 up z to a fork at (0, 0, 50), going on up (A); a side branch B of
+    radius 2 leaving at 15 degrees in the image plane: its centerline runs inside A's lumen
+    for its first ~23 mm (deeper there than in its own tube) before it leaves A's wall."""
+    trunk = np.array([[0.0, 0.0, z] for z in range(0, 51)])
+    a = _line((0, 0, 50), (0, 0, 120))
+    s = np.arange(1.0, 71.0)
+    b = np.stack([s * np.sin(np.radians(15)), 0 * s, 50 + s * np.cos(np.radians(15))], 1)
+    pts = np.concatenate([trunk, a, b])
+    par = np.concatenate([[-1], np.arange(50), [50], 51 + np.arange(len(a) - 1),
+                          [50], 51 + len(a) + np.arange(len(b) - 1)])
+    radii = np.concatenate([np.full(51 + len(a), 8.0), np.full(len(b), 2.0)])
+    return VesselTree.from_arrays(pts, par, radii), np.arange(51 + len(a), len(pts)), s
+
+
+@pytest.mark.parametrize("ostium_travel", [0.0, 0.5, 1.0])
+def test_ostium_travel_discounts_a_side_branch_centerline_inside_the_parent(ostium_travel):
+    """Pushed 10 mm from the fork, a wire that takes B is 10 mm of travel into it, where the
+    part of B's centerline inside A's lumen counts ``ostium_travel`` of its length: with 0,
+    10 mm past B's ostium (a wire at A's wall is already there); with 1, 10 mm along B's
+    centerline."""
+    tree, b_nodes, s = _oblique()
+    ostium = tree.lumen_branch_ids[b_nodes] != tree.branch_ids[b_nodes]
+    inside_mm = float(s[ostium].max())
+    assert 15.0 < inside_mm < 30.0 and ostium[:10].all() and not ostium[35:].any()
+    start = np.zeros(len(tree))
+    start[50] = 1.0
+    f = TipFilter(tree, FilterParams(ostium_travel=ostium_travel))
+    in_b = (start @ f.transition(10.0))[b_nodes]
+    assert in_b.sum() > 0.2
+    mean_s = float(in_b @ s / in_b.sum())
+    # 10 mm of travel: within the inside stretch at that rate, or across it and beyond.
+    expected = (10.0 / ostium_travel if ostium_travel * inside_mm >= 10.0
+                else 10.0 + (1.0 - ostium_travel) * inside_mm)
+    assert mean_s == pytest.approx(expected, abs=4.0)
+
+
+def test_the_branch_of_a_lifted_ostium_node_is_the_lumen_it_lies_in():
+    """An estimate on B's first nodes, inside A's lumen, is reported in A's branch (the branch
+    the tree names for that point, as it names the true tip's)."""
+    tree, b_nodes, _ = _oblique()
+    cam = Camera.from_carm(1100.0, 800.0, 0.4, 512, 0.0, 0.0, isocenter_mm=(0.0, 0.0, 60.0))
+    f = TipFilter(tree)
+    out = f.update(cam.project(tree.points_mm[b_nodes[6]][None])[0], cam, None)
+    assert out.branch_id == tree.lumen_branch_ids[out.node]
+    deep = f.update(cam.project(tree.points_mm[b_nodes[45]][None])[0], cam, None, 12.0)
+    assert deep.node in set(b_nodes.tolist()) and deep.branch_id == tree.branch_ids[b_nodes[0]]
+
+
 def test_pushing_with_a_still_tip_means_the_end_on_branch(end_on):
     """The wire is pushed 3 x 10 mm while the 2D tip stays on the fork's pixel: only the branch
     seen end-on can hold it (A's nodes that far up project well above it). The frame-by-frame
@@ -78,7 +127,10 @@ def test_pushing_with_a_still_tip_means_the_end_on_branch(end_on):
     assert lifted[-1].node in set(b_nodes[8:].tolist())
     frame = lift_tip(tip, tree, cam, None, previous_node=int(a_nodes[2]), advancing=True)
     assert frame.branch_id != tree.branch_ids[b_nodes[0]]            # what the filter avoids
-    back = f.update(tip + np.array([0.0, 12.0]), cam, None, -35.0)
+    # Pulled back in two loops (one move stays within window_mm): still in B, end-on, after
+    # the first; on the trunk below after the second.
+    assert f.update(tip, cam, None, -17.5).branch_id == tree.branch_ids[b_nodes[0]]
+    back = f.update(tip + np.array([0.0, 12.0]), cam, None, -17.5)
     assert tree.branch_ids[back.node] == tree.branch_ids[10]
 
 
@@ -162,6 +214,8 @@ def test_the_filter_is_deterministic_and_rejects_bad_input(end_on):
         FilterParams(sigma_px=0.0)
     with pytest.raises(InputError, match="relocate"):
         FilterParams(relocate=1.0)
+    with pytest.raises(InputError, match="ostium_travel"):
+        FilterParams(ostium_travel=1.5)
 
 
 def test_an_overlap_held_for_many_frames_does_not_pull_the_belief_into_a_far_vessel():

@@ -596,6 +596,23 @@ def test_branches_on_a_y() -> None:
     assert "3 branches" in repr(tree) and "1 bifurcations" in repr(tree)
 
 
+def test_lumen_branch_ids_give_a_side_branch_ostium_to_the_parent() -> None:
+    # A trunk of radius 5 up z to a fork at z = 50, going on up (A); a side branch B of radius
+    # 2.5 leaves along +y: its nodes at y = 1, 2 lie deeper inside the trunk's tube (clearance
+    # -4, -3) than inside their own (-2.5), the rest are B's own (y = 3: -2 against -2.5).
+    trunk = np.array([[0.0, 0.0, z] for z in range(0, 101)])
+    side = np.array([[0.0, y, 50.0] for y in range(1, 21)])
+    par = np.concatenate([[-1], np.arange(100), [50], 101 + np.arange(19)])
+    radii = np.concatenate([np.full(101, 5.0), np.full(20, 2.5)])
+    tree = VesselTree.from_arrays(np.concatenate([trunk, side]), par, radii)
+    ids, lumen = tree.branch_ids, tree.lumen_branch_ids
+    b = ids[101]
+    assert lumen[101] != b and lumen[102] != b
+    assert lumen[101] in (ids[50], ids[51]) and lumen[102] in (ids[50], ids[51])
+    others = np.setdiff1d(np.arange(len(tree)), [101, 102])
+    assert np.array_equal(lumen[others], ids[others])
+
+
 def test_branches_when_the_root_bifurcates() -> None:
     #  3 - 2 - 1 - 0(root) - 4 - 5, and 5 forks into 6 and 7; labels out of depth order.
     pts = np.array([[-3, 0, 0], [-2, 0, 0], [-1, 0, 0], [0, 0, 0], [1, 0, 0], [2, 0, 0],

@@ -85,7 +85,9 @@ class Lifted:
     nearest edge nearest the lifted point),
     ``point_mm`` (3,) on the pre-operative centerline (tree frame, what planning uses),
     ``registered_mm`` (3,) the same point in the registered (intra-operative) frame,
-    ``distance_px`` from the 2D tip to the projected centerline, ``branch_id`` of ``node``,
+    ``distance_px`` from the 2D tip to the projected centerline, ``branch_id``: the branch whose
+    lumen holds ``node``'s point (:attr:`~vp3d.tree.VesselTree.lumen_branch_ids`: ``node``'s own
+    branch except on a side branch's first nodes, inside the parent at its ostium),
     ``n_candidates`` nodes that were allowed; ``tip_mm`` (3,) the 3D tip estimate (tree frame):
     ``point_mm`` moved to the viewing ray through the tip pixel (see the module docstring);
     ``tip_registered_mm`` the same in the registered frame; ``score``: the chosen edge's
@@ -238,7 +240,7 @@ def _lift(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
         inside = int(tree.containing_node(tip_tree)[0])
         if np.isfinite(path_mm[inside]):
             node = inside
-    return Lifted(node, point, point_reg, float(d[k]), int(tree.branch_ids[node]), n_cand,
+    return Lifted(node, point, point_reg, float(d[k]), int(tree.lumen_branch_ids[node]), n_cand,
                   tip_tree, tip_reg, float(score[k]))
 
 

@@ -7,11 +7,17 @@ next frame's window is centred on it. :class:`TipFilter` keeps a belief over all
 instead and updates it each loop with two things the pilot knows:
 
 * **motion** (predict): the robot's translation since the last estimate moves the tip along the
-  tree. For a node pair (i, j) within ``window_mm`` of tree length, the signed displacement
-  ``s = depth(j) - depth(i)`` (distance from the entry along the tree) is scored with a normal
+  tree. For a node pair (i, j) within ``window_mm`` of travel (below), the signed displacement
+  ``s = depth(j) - depth(i)`` (travel from the entry along the tree) is scored with a normal
   density around ``gain * translate_mm``; an advance cannot go back toward the entry by more
   than ``back_slack_mm`` (a buckling wire, a J tip that flips), a retraction cannot go into
-  another branch by more than ``retract_slack_mm`` (it retraces the way it came);
+  another branch by more than ``retract_slack_mm`` (it retraces the way it came). Depth is
+  the wire's travel along the tree: centerline length, except where a side branch's
+  centerline starts on the parent's axis and runs inside the parent's lumen toward its wall
+  (its first nodes lie deeper in the parent's tube than in their own: 9 mm of the left common
+  carotid's), which counts ``ostium_travel`` of its length. A wire at the wall enters the
+  side branch without advancing along that stretch, one on the parent's axis crosses the
+  lumen first; the default counts it all (see :class:`FilterParams` for what each costs);
 * **appearance** (update): the tracked 2D tip lies inside the projected tube of the node that
   holds it, uniformly across the tube's width, so the likelihood is ``1 / r_px`` inside (a
   narrow vessel explains a tip better than a wide one that also covers it: Bayes, not a
@@ -30,7 +36,10 @@ where two vessels overlap in the image: a narrower vessel there explains the tip
 than the wide one that holds it, in every frame (it is the same tip on the same wall, not fresh
 evidence), and some 20 frames of that made a jump of 250 mm along the tree the estimate (task 2
 of ``experiments/registration.py``, at the left common carotid's target). The estimate is the
-node of largest belief, its 3D point moved to the viewing ray as :func:`lift_tip` moves one. The
+node of largest belief, its 3D point moved to the viewing ray as :func:`lift_tip` moves one;
+its branch is the one whose lumen holds that node's point
+(:attr:`~vp3d.tree.VesselTree.lumen_branch_ids`), the rule that names the branch of the true
+tip too: a side branch's first nodes, inside the parent at the ostium, are the parent's. The
 filter is deterministic; the tree's neighbourhood tables are cached per tree.
 """
 
@@ -51,8 +60,6 @@ from vp3d.geometry import Camera
 from vp3d.lifting import (
     Lifted,
     LiftingParams,
-    _from_root_mm,
-    _graph,
     _lift,
     _path_lengths,
     _registered,
@@ -86,7 +93,17 @@ class FilterParams:
     end-on the nearest projected point lies where the wire's offset from the centerline puts
     it, not where the tip is: with 3 mm, 37 (and with the uniform likelihood along, 45) of
     task 3's 60 frames in ``experiments/registration.py`` had the 3D tip within the local
-    radius, with 0, 52 (throwaway runs of that experiment's lifting part, task by task)."""
+    radius, with 0, 52 (throwaway runs of that experiment's lifting part, task by task);
+    ``ostium_travel``: the share of the length of a side branch's first nodes, those deeper
+    in another branch's lumen than in their own, that counts as the wire's travel (the
+    module docstring). 1, the default, counts it all. With 0, the oracle-driven sequences of
+    ``experiments/registration.py`` have the right branch in 292 of 300 frames, against 288
+    (with 1 the filter stays in the parent for a frame or two after the wire has entered a
+    side branch: one 4 mm command moved the tip 4 mm in space and 17 mm along the tree, 9 of
+    them the left common carotid's stretch inside the arch), but the pilot enters side
+    branches it has missed: vp3d-plus on task 2, seeds 20-39, took 33.5 loops on average,
+    against 20.1 (0.5: 23.0), its estimate in the left common carotid while the wire went on
+    along the arch (``experiments/ostium_travel.py``)."""
 
     window_mm: float = 30.0
     gain: float = 1.0
@@ -98,6 +115,7 @@ class FilterParams:
     relocate: float = 1e-3
     relocate_below: float = 0.01
     point_mm: float = 0.0
+    ostium_travel: float = 1.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -109,6 +127,8 @@ class FilterParams:
                              field="FilterParams")
         if self.relocate >= 1:
             raise InputError(f"must be < 1, got {self.relocate}", field="relocate")
+        if self.ostium_travel > 1:
+            raise InputError(f"must be <= 1, got {self.ostium_travel}", field="ostium_travel")
         if self.relocate_below > 1:
             raise InputError(f"must be <= 1, got {self.relocate_below}", field="relocate_below")
 
@@ -127,14 +147,38 @@ class _Pairs:
 
 
 _LIFTING = LiftingParams()
-_PAIRS: weakref.WeakKeyDictionary[VesselTree, dict[float, _Pairs]] = \
+# Sparse graphs drop explicit zeros: an ostium edge keeps at least this length (mm).
+_MIN_EDGE_MM = 1e-6
+
+
+def _travel_graph(tree: VesselTree, ostium_travel: float) -> sparse.csr_matrix:
+    """The tree's edges weighted by the wire's travel along them: their length, except an
+    edge into a node that lies in another branch's lumen (a side branch's first nodes at its
+    ostium, :attr:`~vp3d.tree.VesselTree.lumen_branch_ids`), which counts ``ostium_travel``
+    of its length. That part of the side branch's centerline runs inside the parent, from
+    the parent's axis to its wall; a wire at the wall crosses it without advancing (see the
+    module docstring)."""
+    e = tree.edges
+    par = np.asarray(tree.parents)
+    child = np.where(par[e[:, 1]] == e[:, 0], e[:, 1], e[:, 0])
+    length = np.linalg.norm(tree.points_mm[e[:, 0]] - tree.points_mm[e[:, 1]], axis=1)
+    ostium = tree.lumen_branch_ids[child] != tree.branch_ids[child]
+    w = np.where(ostium, np.maximum(ostium_travel * length, _MIN_EDGE_MM), length)
+    n = len(tree)
+    g = sparse.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    return g.maximum(g.T).tocsr()
+
+
+_PAIRS: weakref.WeakKeyDictionary[VesselTree, dict[tuple[float, float], _Pairs]] = \
     weakref.WeakKeyDictionary()
 
 
-def _pairs(tree: VesselTree, window_mm: float) -> _Pairs:
+def _pairs(tree: VesselTree, window_mm: float, ostium_travel: float) -> _Pairs:
     cache = _PAIRS.setdefault(tree, {})
-    if window_mm not in cache:
-        dist = sparse.coo_matrix(csgraph.dijkstra(_graph(tree), directed=False,
+    key = (window_mm, ostium_travel)
+    if key not in cache:
+        travel = _travel_graph(tree, ostium_travel)
+        dist = sparse.coo_matrix(csgraph.dijkstra(travel, directed=False,
                                                   limit=window_mm) + 0.0)
         # dijkstra marks unreachable pairs inf and the diagonal 0; keep the finite ones
         # (the diagonal included: coo drops explicit zeros only when told to).
@@ -146,12 +190,12 @@ def _pairs(tree: VesselTree, window_mm: float) -> _Pairs:
         d = np.concatenate([d, np.zeros(len(tree))])
         order = np.lexsort((cols, rows))     # row-major, as a CSR matrix stores them
         rows, cols, d = rows[order], cols[order], d[order]
-        depth = _from_root_mm(tree)
+        depth = csgraph.dijkstra(travel, directed=False, indices=tree.root)
         signed = depth[cols] - depth[rows]
         up = 0.5 * (d - signed)
         indptr = np.searchsorted(rows, np.arange(len(tree) + 1))
-        cache[window_mm] = _Pairs(rows, cols, indptr, signed, up, d - up)
-    return cache[window_mm]
+        cache[key] = _Pairs(rows, cols, indptr, signed, up, d - up)
+    return cache[key]
 
 
 class TipFilter:
@@ -167,7 +211,7 @@ class TipFilter:
     def __init__(self, tree: VesselTree, params: FilterParams = FilterParams(),
                  lifting: LiftingParams = _LIFTING):
         self.tree, self.params, self.lifting = tree, params, lifting
-        self._pairs = _pairs(tree, params.window_mm)
+        self._pairs = _pairs(tree, params.window_mm, params.ostium_travel)
         # Each node's neighbour for the vessel's direction: its parent (the root: a child).
         par = np.asarray(tree.parents)
         kids = np.flatnonzero(par == int(tree.root))
@@ -285,6 +329,5 @@ class TipFilter:
             near = np.full(n, np.inf)
             near[node] = 0.0
         lifted = _lift(tip, self.tree, camera, registration, near, None, 0.0)
-        return dataclasses.replace(lifted, branch_id=int(branch[lifted.node]),
-                                   n_candidates=int((posterior > 1e-6).sum()),
+        return dataclasses.replace(lifted, n_candidates=int((posterior > 1e-6).sum()),
                                    relocated=relocated)

@@ -304,6 +304,14 @@ class VesselTree:
         breadth-first order, so branch 0 starts at the root."""
         return self._branches[0]
 
+    @cached_property
+    def lumen_branch_ids(self) -> IntArray:
+        """(N,) the branch whose lumen holds each node's point deepest (:meth:`containing_node`
+        of the node itself, the rule that names the branch of any point): the node's own
+        branch, except for a side branch's first nodes, which lie inside the parent's lumen
+        at its ostium and belong to the parent's (or a sibling's) there."""
+        return _readonly(self.branch_ids[self.containing_node(self._points)])
+
     @property
     def branch_parent(self) -> IntArray:
         """(B,) parent branch of each branch, -1 for branch 0."""
