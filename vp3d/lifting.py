@@ -85,9 +85,11 @@ class Lifted:
     nearest edge nearest the lifted point),
     ``point_mm`` (3,) on the pre-operative centerline (tree frame, what planning uses),
     ``registered_mm`` (3,) the same point in the registered (intra-operative) frame,
-    ``distance_px`` from the 2D tip to the projected centerline, ``branch_id``: the branch whose
-    lumen holds ``node``'s point (:attr:`~vp3d.tree.VesselTree.lumen_branch_ids`: ``node``'s own
-    branch except on a side branch's first nodes, inside the parent at its ostium),
+    ``distance_px`` from the 2D tip to the projected centerline, ``branch_id``: the branch the
+    tree names for the estimate, as for any point (:meth:`~vp3d.tree.VesselTree.containing_node`):
+    that of the edge holding ``tip_mm`` deepest where ``node`` is its child, else the branch whose
+    lumen holds ``node``'s point (:attr:`~vp3d.tree.VesselTree.lumen_branch_ids`: its own but on
+    a side branch's first nodes, which lie inside the parent at the ostium),
     ``n_candidates`` nodes that were allowed; ``tip_mm`` (3,) the 3D tip estimate (tree frame):
     ``point_mm`` moved to the viewing ray through the tip pixel (see the module docstring);
     ``tip_registered_mm`` the same in the registered frame; ``score``: the chosen edge's
@@ -116,15 +118,23 @@ _GRAPHS: weakref.WeakKeyDictionary[VesselTree, sparse.csr_matrix] = weakref.Weak
 _DEFAULT = LiftingParams()
 
 
+def _edge_lengths_mm(tree: VesselTree) -> NDArray[np.float64]:
+    e = tree.edges
+    return np.linalg.norm(tree.points_mm[e[:, 0]] - tree.points_mm[e[:, 1]], axis=1)
+
+
+def _edge_graph(tree: VesselTree, weights: NDArray[np.float64]) -> sparse.csr_matrix:
+    """The symmetric sparse graph of ``tree.edges`` with ``weights`` (> 0: explicit zeros
+    are no edge to scipy's graph routines)."""
+    e, n = tree.edges, len(tree)
+    g = sparse.coo_matrix((weights, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    return g.maximum(g.T).tocsr()
+
+
 def _graph(tree: VesselTree) -> sparse.csr_matrix:
     g = _GRAPHS.get(tree)
     if g is None:
-        e = tree.edges
-        w = np.linalg.norm(tree.points_mm[e[:, 0]] - tree.points_mm[e[:, 1]], axis=1)
-        n = len(tree)
-        g = sparse.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-        g = g.maximum(g.T).tocsr()
-        _GRAPHS[tree] = g
+        g = _GRAPHS[tree] = _edge_graph(tree, _edge_lengths_mm(tree))
     return g
 
 
@@ -234,14 +244,15 @@ def _lift(tip_px: ArrayLike, tree: VesselTree, camera: Camera,
     tip_reg = _onto_ray(camera, tip, point_reg, radius)
     R = np.eye(3) if registration is None else np.asarray(registration.transform)[:3, :3]
     tip_tree = point + R.T @ (tip_reg - point_reg)
+    branch = int(tree.lumen_branch_ids[node])
     if path_mm is not None:
         # Label the vessel as the tree does (the tube holding the estimate deepest), which
         # settles the junctions where the tip lies inside two tubes; reachable ones only.
         inside = int(tree.containing_node(tip_tree)[0])
         if np.isfinite(path_mm[inside]):
-            node = inside
-    return Lifted(node, point, point_reg, float(d[k]), int(tree.lumen_branch_ids[node]), n_cand,
-                  tip_tree, tip_reg, float(score[k]))
+            node, branch = inside, int(tree.branch_ids[inside])
+    return Lifted(node, point, point_reg, float(d[k]), branch, n_cand, tip_tree, tip_reg,
+                  float(score[k]))
 
 
 def _break_tie(tree: VesselTree, ea: NDArray[np.int64], eb: NDArray[np.int64],

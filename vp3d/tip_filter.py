@@ -60,6 +60,9 @@ from vp3d.geometry import Camera
 from vp3d.lifting import (
     Lifted,
     LiftingParams,
+    _edge_graph,
+    _edge_lengths_mm,
+    _graph,
     _lift,
     _path_lengths,
     _registered,
@@ -156,17 +159,15 @@ def _travel_graph(tree: VesselTree, ostium_travel: float) -> sparse.csr_matrix:
     edge into a node that lies in another branch's lumen (a side branch's first nodes at its
     ostium, :attr:`~vp3d.tree.VesselTree.lumen_branch_ids`), which counts ``ostium_travel``
     of its length. That part of the side branch's centerline runs inside the parent, from
-    the parent's axis to its wall; a wire at the wall crosses it without advancing (see the
-    module docstring)."""
-    e = tree.edges
-    par = np.asarray(tree.parents)
-    child = np.where(par[e[:, 1]] == e[:, 0], e[:, 1], e[:, 0])
-    length = np.linalg.norm(tree.points_mm[e[:, 0]] - tree.points_mm[e[:, 1]], axis=1)
-    ostium = tree.lumen_branch_ids[child] != tree.branch_ids[child]
-    w = np.where(ostium, np.maximum(ostium_travel * length, _MIN_EDGE_MM), length)
-    n = len(tree)
-    g = sparse.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
-    return g.maximum(g.T).tocsr()
+    the parent's axis toward its wall; a wire at the wall crosses it without advancing (see
+    the module docstring)."""
+    if ostium_travel == 1.0:
+        return _graph(tree)
+    w = _edge_lengths_mm(tree)
+    child = tree.edges[:len(tree) - 1, 1]        # the (parent, child) rows, then loop edges
+    ostium = np.flatnonzero(tree.lumen_branch_ids[child] != tree.branch_ids[child])
+    w[ostium] = np.maximum(ostium_travel * w[ostium], _MIN_EDGE_MM)
+    return _edge_graph(tree, w)
 
 
 _PAIRS: weakref.WeakKeyDictionary[VesselTree, dict[tuple[float, float], _Pairs]] = \
