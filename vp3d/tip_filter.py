@@ -15,9 +15,10 @@ instead and updates it each loop with two things the pilot knows:
   the wire's travel along the tree: centerline length, except where a side branch's
   centerline starts on the parent's axis and runs inside the parent's lumen toward its wall
   (its first nodes lie deeper in the parent's tube than in their own: 9 mm of the left common
-  carotid's), which counts ``ostium_travel`` of its length. A wire at the wall enters the
-  side branch without advancing along that stretch, one on the parent's axis crosses the
-  lumen first; the default counts it all (see :class:`FilterParams` for what each costs);
+  carotid's in the default phantom's centerlines), which counts ``ostium_travel`` of its
+  length. A wire at the wall enters the side branch without advancing along that stretch,
+  one on the parent's axis crosses the lumen first; the default counts it all (see
+  :class:`FilterParams` for what each costs);
 * **appearance** (update): the tracked 2D tip lies inside the projected tube of the node that
   holds it, uniformly across the tube's width, so the likelihood is ``1 / r_px`` inside (a
   narrow vessel explains a tip better than a wide one that also covers it: Bayes, not a
@@ -99,14 +100,18 @@ class FilterParams:
     radius, with 0, 52 (throwaway runs of that experiment's lifting part, task by task);
     ``ostium_travel``: the share of the length of a side branch's first nodes, those deeper
     in another branch's lumen than in their own, that counts as the wire's travel (the
-    module docstring). 1, the default, counts it all. With 0, the oracle-driven sequences of
-    ``experiments/registration.py`` have the right branch in 292 of 300 frames, against 288
-    (with 1 the filter stays in the parent for a frame or two after the wire has entered a
-    side branch: one 4 mm command moved the tip 4 mm in space and 17 mm along the tree, 9 of
-    them the left common carotid's stretch inside the arch), but the pilot enters side
-    branches it has missed: vp3d-plus on task 2, seeds 20-39, took 33.5 loops on average,
-    against 20.1 (0.5: 23.0), its estimate in the left common carotid while the wire went on
-    along the arch (``experiments/ostium_travel.py``)."""
+    module docstring). 1, the default, counts it all. A map from true centerlines has many
+    such nodes (66 in the default phantom's, whose side branches start on the parent's
+    axis), one from the CTA's skeleton few (3 in the benchmark's map, whose side branches
+    start at the parent's wall). With 0, on the phantom's centerlines (the oracle-driven
+    sequences of ``experiments/registration.py``) the filter has the right branch in 292 of
+    300 frames, against 288: with 1 it stays in the parent for a frame or two after the wire
+    has entered a side branch (one 4 mm command moved the tip 4 mm in space and 17 mm along
+    the tree, 9 of them the left common carotid's stretch inside the arch). On the
+    benchmark's map, 0 changes the first loop of task 2, whose wire starts by two of its 3
+    such nodes: over seeds 20-39 vp3d-plus's first command differs in all 20 episodes and
+    its mean loops went from 20.1 to 33.5 (0.5: 23.0; ``experiments/ostium_travel.py``), so
+    the default stays with what the benchmark was measured with."""
 
     window_mm: float = 30.0
     gain: float = 1.0
