@@ -63,7 +63,6 @@ from vp3d.lifting import (
     LiftingParams,
     _edge_graph,
     _edge_lengths_mm,
-    _graph,
     _lift,
     _path_lengths,
     _registered,
@@ -102,8 +101,8 @@ class FilterParams:
     in another branch's lumen than in their own, that counts as the wire's travel (the
     module docstring). 1, the default, counts it all. A map from true centerlines has many
     such nodes (66 in the default phantom's, whose side branches start on the parent's
-    axis), one from the CTA's skeleton few (3 in the benchmark's map, whose side branches
-    start at the parent's wall). With 0, on the phantom's centerlines (the oracle-driven
+    axis); a map skeletonized from the CTA has few (3 in the benchmark's, whose side
+    branches start at the parent's wall). With 0, on the phantom's centerlines (the oracle-driven
     sequences of ``experiments/registration.py``) the filter has the right branch in 292 of
     300 frames, against 288: with 1 it stays in the parent for a frame or two after the wire
     has entered a side branch (one 4 mm command moved the tip 4 mm in space and 17 mm along
@@ -165,9 +164,8 @@ def _travel_graph(tree: VesselTree, ostium_travel: float) -> sparse.csr_matrix:
     ostium, :attr:`~vp3d.tree.VesselTree.lumen_branch_ids`), which counts ``ostium_travel``
     of its length. That part of the side branch's centerline runs inside the parent, from
     the parent's axis toward its wall; a wire at the wall crosses it without advancing (see
-    the module docstring)."""
-    if ostium_travel == 1.0:
-        return _graph(tree)
+    the module docstring). Built when a filter is made (``lumen_branch_ids``, cached per
+    tree, takes ~0.1 s on the benchmark's 2,062-node map), not inside a control loop."""
     w = _edge_lengths_mm(tree)
     child = tree.edges[:len(tree) - 1, 1]        # the (parent, child) rows, then loop edges
     ostium = np.flatnonzero(tree.lumen_branch_ids[child] != tree.branch_ids[child])
