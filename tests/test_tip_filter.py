@@ -106,7 +106,9 @@ def test_the_branch_of_a_lifted_ostium_node_is_the_lumen_it_lies_in():
     cam = Camera.from_carm(1100.0, 800.0, 0.4, 512, 0.0, 0.0, isocenter_mm=(0.0, 0.0, 60.0))
     f = TipFilter(tree)
     out = f.update(cam.project(tree.points_mm[b_nodes[6]][None])[0], cam, None)
-    assert out.branch_id == tree.lumen_branch_ids[out.node]
+    ostium = tree.lumen_branch_ids[out.node] != tree.branch_ids[out.node]
+    assert ostium and out.branch_id == tree.lumen_branch_ids[out.node] \
+        != tree.branch_ids[b_nodes[0]]
     deep = f.update(cam.project(tree.points_mm[b_nodes[45]][None])[0], cam, None, 12.0)
     assert deep.node in set(b_nodes.tolist()) and deep.branch_id == tree.branch_ids[b_nodes[0]]
 
