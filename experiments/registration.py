@@ -166,8 +166,8 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
         prev = None
         sent_mm = 0.0
         belief = TipFilter(tree)   # the pilot's default lifting
-        # The same with a side branch's stretch inside its parent counted as no travel.
-        belief0 = TipFilter(tree, FilterParams(ostium_travel=0.0))
+        # The same without the entry-stretch motion model (travel = centerline length).
+        belief0 = TipFilter(tree, FilterParams(entry_ratio=0.0))
         k = 0
         try:
             for k in range(cfg.commands):
@@ -408,8 +408,8 @@ def main() -> None:
         fe = col(frames, "filter_err_r")
         add("3D tip error <= local radius, filter (tip on the viewing ray)", _rate(fe <= 1.0))
         f0 = np.array([f["filter0_branch"] for f in frames])
-        add("the filter with a side branch's stretch inside its parent counted as no travel "
-            "(FilterParams.ostium_travel 0; not the default, see its docstring): correct "
+        add("the filter without the side-branch entry stretch (FilterParams.entry_ratio 0: "
+            "travel is centerline length everywhere, the motion model before): correct "
             "branch; 3D tip error <= local radius",
             f"{_rate(f0 == tb)}; {_rate(col(frames, 'filter0_err_r') <= 1.0)}")
         add("3D tip error <= local radius, filter, per task (tasks in order)",

@@ -6,6 +6,7 @@ import pytest
 from vp3d.errors import InputError
 from vp3d.geometry import Camera
 from vp3d.lifting import _from_root_mm, lift_tip
+from vp3d.ostium import entry_stretch
 from vp3d.tip_filter import FilterParams, TipFilter
 from vp3d.tree import VesselTree
 
@@ -77,26 +78,38 @@ def _oblique():
     return VesselTree.from_arrays(pts, par, radii), np.arange(51 + len(a), len(pts)), s
 
 
-@pytest.mark.parametrize("ostium_travel", [0.0, 0.5, 1.0])
-def test_ostium_travel_discounts_a_side_branch_centerline_inside_the_parent(ostium_travel):
-    """Pushed 10 mm from the fork, a wire that takes B is 10 mm of travel into it, where the
-    part of B's centerline inside A's lumen counts ``ostium_travel`` of its length: with 0,
-    10 mm past B's ostium (a wire at A's wall is already there); with 1, 10 mm along B's
-    centerline."""
+def test_the_entry_stretch_spreads_a_push_into_a_side_branch_over_its_stretch():
+    """Pushed 10 mm from the fork, a wire that takes B has travelled 10 mm, of which anywhere
+    between none and all went across B's entry stretch inside A's lumen: without the stretch
+    model the belief in B is centred 10 mm along B's centerline, with it between 10 mm and
+    10 mm past the stretch; B keeps about the same share of the belief as without."""
     tree, b_nodes, s = _oblique()
-    ostium = tree.lumen_branch_ids[b_nodes] != tree.branch_ids[b_nodes]
-    inside_mm = float(s[ostium].max())
-    assert 15.0 < inside_mm < 30.0 and ostium[:10].all() and not ostium[35:].any()
+    stretch_mm = float(s[entry_stretch(tree, 0.7)[b_nodes]].max())
     start = np.zeros(len(tree))
     start[50] = 1.0
-    f = TipFilter(tree, FilterParams(ostium_travel=ostium_travel))
-    in_b = (start @ f.transition(10.0))[b_nodes]
-    assert in_b.sum() > 0.2
-    mean_s = float(in_b @ s / in_b.sum())
-    # 10 mm of travel: within the inside stretch at that rate, or across it and beyond.
-    expected = (10.0 / ostium_travel if ostium_travel * inside_mm >= 10.0
-                else 10.0 + (1.0 - ostium_travel) * inside_mm)
-    assert mean_s == pytest.approx(expected, abs=4.0)
+    share, mean_s = {}, {}
+    for ratio in (0.0, 0.7):
+        moved = start @ TipFilter(tree, FilterParams(entry_ratio=ratio)).transition(10.0)
+        in_b = moved[b_nodes]
+        share[ratio], mean_s[ratio] = float(in_b.sum()), float(in_b @ s / in_b.sum())
+    assert mean_s[0.0] == pytest.approx(10.0, abs=1.0)
+    assert 10.0 + 0.25 * stretch_mm < mean_s[0.7] < 10.0 + 0.75 * stretch_mm
+    assert 0.7 < share[0.7] / share[0.0] < 1.4
+
+
+def test_a_retraction_does_not_enter_a_side_branch_across_its_stretch():
+    """The slack tests read centerline length: a pull-back from A, just past the fork, goes no
+    farther into B's stretch than ``retract_slack_mm`` of its centerline, although crossing
+    the stretch costs no travel."""
+    tree, b_nodes, _ = _oblique()
+    f = TipFilter(tree)
+    assert entry_stretch(tree, f.params.entry_ratio)[b_nodes[:10]].all()
+    in_a = np.zeros(len(tree))
+    in_a[55] = 1.0                                           # 5 mm up A past the fork
+    back = in_a @ f.transition(-8.0)
+    depth = _from_root_mm(tree)
+    assert back[b_nodes[int(f.params.retract_slack_mm):]].sum() == 0.0
+    assert float(back @ depth) == pytest.approx(depth[55] - 8.0, abs=1.5)
 
 
 def test_the_branch_of_a_lifted_ostium_node_is_the_lumen_it_lies_in():
@@ -216,8 +229,8 @@ def test_the_filter_is_deterministic_and_rejects_bad_input(end_on):
         FilterParams(sigma_px=0.0)
     with pytest.raises(InputError, match="relocate"):
         FilterParams(relocate=1.0)
-    with pytest.raises(InputError, match="ostium_travel"):
-        FilterParams(ostium_travel=1.5)
+    with pytest.raises(InputError, match="entry_ratio"):
+        FilterParams(entry_ratio=-0.5)
 
 
 def test_an_overlap_held_for_many_frames_does_not_pull_the_belief_into_a_far_vessel():

@@ -11,14 +11,15 @@ instead and updates it each loop with two things the pilot knows:
   ``s = depth(j) - depth(i)`` (travel from the entry along the tree) is scored with a normal
   density around ``gain * translate_mm``; an advance cannot go back toward the entry by more
   than ``back_slack_mm`` (a buckling wire, a J tip that flips), a retraction cannot go into
-  another branch by more than ``retract_slack_mm`` (it retraces the way it came). Depth is
-  the wire's travel along the tree: centerline length, except where a side branch's
-  centerline starts on the parent's axis and runs inside the parent's lumen toward its wall
-  (its first nodes lie deeper in the parent's tube than in their own: 9 mm of the left common
-  carotid's in the default phantom's centerlines), which counts ``ostium_travel`` of its
-  length. A wire at the wall enters the side branch without advancing along that stretch,
-  one on the parent's axis crosses the lumen first; the default counts it all (see
-  :class:`FilterParams` for what each costs);
+  another branch by more than ``retract_slack_mm`` (it retraces the way it came: both read on
+  centerline length). Depth is the wire's travel along the tree: centerline length, except on
+  a narrow side branch's entry stretch (:func:`vp3d.ostium.entry_stretch`: its first nodes,
+  inside the lumen of the vessel it leaves, between that vessel's axis and its wall). A wire
+  at the wall enters the ostium without travelling along that stretch, one on the axis
+  travels all of it, so the travel across it is anywhere between none and its length: where
+  a pair's way crosses such a stretch, ``s`` spans an interval and the pair's score is the
+  normal density averaged over it (uniformly: a branch keeps its share of the belief per mm
+  of travel, spread over more of its nodes);
 * **appearance** (update): the tracked 2D tip lies inside the projected tube of the node that
   holds it, uniformly across the tube's width, so the likelihood is ``1 / r_px`` inside (a
   narrow vessel explains a tip better than a wide one that also covers it: Bayes, not a
@@ -55,6 +56,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import sparse
 from scipy.sparse import csgraph
+from scipy.special import ndtr
 
 from vp3d.errors import InputError
 from vp3d.geometry import Camera
@@ -69,6 +71,7 @@ from vp3d.lifting import (
     _Registration,
     lift_tip,
 )
+from vp3d.ostium import entry_stretch
 from vp3d.tree import VesselTree
 
 __all__ = ["FilterParams", "TipFilter"]
@@ -97,20 +100,17 @@ class FilterParams:
     it, not where the tip is: with 3 mm, 37 (and with the uniform likelihood along, 45) of
     task 3's 60 frames in ``experiments/registration.py`` had the 3D tip within the local
     radius, with 0, 52 (throwaway runs of that experiment's lifting part, task by task);
-    ``ostium_travel``: the share of the length of a side branch's first nodes, those deeper
-    in another branch's lumen than in their own, that counts as the wire's travel (the
-    module docstring). 1, the default, counts it all. A map from true centerlines has many
-    such nodes (66 in the default phantom's, whose side branches start on the parent's
-    axis); a map skeletonized from the CTA has few (3 in the benchmark's, whose side
-    branches start at the parent's wall). With 0, on the phantom's centerlines (the oracle-driven
-    sequences of ``experiments/registration.py``) the filter has the right branch in 292 of
-    300 frames, against 288: with 1 it stays in the parent for a frame or two after the wire
-    has entered a side branch (one 4 mm command moved the tip 4 mm in space and 17 mm along
-    the tree, 9 of them the left common carotid's stretch inside the arch). On the
-    benchmark's map, 0 changes the first loop of task 2, whose wire starts by two of its 3
-    such nodes: over seeds 20-39 vp3d-plus's first command differs in all 20 episodes and
-    its mean loops went from 20.1 to 33.5 (0.5: 23.0; ``experiments/ostium_travel.py``), so
-    the default stays with what the benchmark was measured with."""
+    ``entry_ratio``: a side branch narrower than this share of the radius at its fork has an
+    entry stretch (the module docstring; :func:`vp3d.ostium.entry_stretch`); 0 turns the
+    stretch model off (travel is centerline length everywhere, the model before 2026-12-25).
+    Without it, travel into a side branch from a wide vessel is overestimated by up to that
+    vessel's radius and the belief lags behind a wire that entered one (task 5, the left
+    subclavian's first loop after the arch: one 16 mm push moved the tip 30 mm along the
+    benchmark's map). Replayed on 69 recorded benchmark episodes (the pilot's own frames,
+    seeds 0-7 and 0-5): the 3D tip error within the local radius in 91.2 % (vp3d) and
+    93.6 % (vp3d-plus) of frames, against 88.8 % and 91.2 % without; 0.5 and 0.85 gave the
+    same. With no width test (every branch), the arch's pieces in the skeletonized map
+    (branches as wide as the arch) became stretches, and task 2 fell from 91 % to 83 %."""
 
     window_mm: float = 30.0
     gain: float = 1.0
@@ -122,7 +122,7 @@ class FilterParams:
     relocate: float = 1e-3
     relocate_below: float = 0.01
     point_mm: float = 0.0
-    ostium_travel: float = 1.0
+    entry_ratio: float = 0.7
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -134,71 +134,69 @@ class FilterParams:
                              field="FilterParams")
         if self.relocate >= 1:
             raise InputError(f"must be < 1, got {self.relocate}", field="relocate")
-        if self.ostium_travel > 1:
-            raise InputError(f"must be <= 1, got {self.ostium_travel}", field="ostium_travel")
         if self.relocate_below > 1:
             raise InputError(f"must be <= 1, got {self.relocate_below}", field="relocate_below")
 
 
 @dataclass(frozen=True)
 class _Pairs:
-    """Node pairs (i, j) within the window: signed displacement and how far each goes back
-    toward the entry (up to the common ancestor) and then forward (down from it)."""
+    """Node pairs (i, j) within the window: the signed displacement along the centerline and
+    with the entry stretches crossed at no cost (the same but where the way crosses one), and
+    how far the way goes back toward the entry (up to the common ancestor) and then forward
+    (down from it) along the centerline."""
 
     rows: NDArray[np.int64]
     cols: NDArray[np.int64]
     indptr: NDArray[np.int64]
     signed_mm: NDArray[np.float64]
+    short_mm: NDArray[np.float64]
     up_mm: NDArray[np.float64]
     down_mm: NDArray[np.float64]
 
 
 _LIFTING = LiftingParams()
-# Sparse graphs drop explicit zeros: an ostium edge keeps at least this length (mm).
+# Sparse graphs drop explicit zeros: a stretch's edge keeps at least this length (mm).
 _MIN_EDGE_MM = 1e-6
-
-
-def _travel_graph(tree: VesselTree, ostium_travel: float) -> sparse.csr_matrix:
-    """The tree's edges weighted by the wire's travel along them: their length, except an
-    edge into a node that lies in another branch's lumen (a side branch's first nodes at its
-    ostium, :attr:`~vp3d.tree.VesselTree.lumen_branch_ids`), which counts ``ostium_travel``
-    of its length. That part of the side branch's centerline runs inside the parent, from
-    the parent's axis toward its wall; a wire at the wall crosses it without advancing (see
-    the module docstring). Built when a filter is made (``lumen_branch_ids``, cached per
-    tree, takes ~0.1 s on the benchmark's 2,062-node map), not inside a control loop."""
-    w = _edge_lengths_mm(tree)
-    child = tree.edges[:len(tree) - 1, 1]        # the (parent, child) rows, then loop edges
-    ostium = np.flatnonzero(tree.lumen_branch_ids[child] != tree.branch_ids[child])
-    w[ostium] = np.maximum(ostium_travel * w[ostium], _MIN_EDGE_MM)
-    return _edge_graph(tree, w)
-
 
 _PAIRS: weakref.WeakKeyDictionary[VesselTree, dict[tuple[float, float], _Pairs]] = \
     weakref.WeakKeyDictionary()
 
 
-def _pairs(tree: VesselTree, window_mm: float, ostium_travel: float) -> _Pairs:
+def _pairs(tree: VesselTree, window_mm: float, entry_ratio: float) -> _Pairs:
+    """The pair table, cached per tree: pairs within ``window_mm`` of the shortest travel (the
+    entry stretches crossed at no cost), their depth change with the stretches at no cost and
+    at full length, and their way's centerline length up and down for the slack tests. Built
+    when a filter is made (two dense Dijkstra runs with a distance limit), not in a loop."""
     cache = _PAIRS.setdefault(tree, {})
-    key = (window_mm, ostium_travel)
+    key = (window_mm, entry_ratio)
     if key not in cache:
-        travel = _travel_graph(tree, ostium_travel)
-        dist = sparse.coo_matrix(csgraph.dijkstra(travel, directed=False,
-                                                  limit=window_mm) + 0.0)
+        n = len(tree)
+        length = _edge_lengths_mm(tree)
+        stretch = np.zeros(len(length), bool)
+        stretch[:n - 1] = entry_stretch(tree, entry_ratio)[tree.edges[:n - 1, 1]]
+        full = _edge_graph(tree, length)
+        short = _edge_graph(tree, np.where(stretch, _MIN_EDGE_MM, length))
+        dist = sparse.coo_matrix(csgraph.dijkstra(short, directed=False, limit=window_mm)
+                                 + 0.0)
         # dijkstra marks unreachable pairs inf and the diagonal 0; keep the finite ones
         # (the diagonal included: coo drops explicit zeros only when told to).
-        d = np.asarray(dist.data)
-        keep = np.isfinite(d)
-        rows, cols, d = dist.row[keep].astype(np.int64), dist.col[keep].astype(np.int64), d[keep]
-        diag = np.arange(len(tree))
-        rows, cols = np.concatenate([rows, diag]), np.concatenate([cols, diag])
-        d = np.concatenate([d, np.zeros(len(tree))])
+        keep = np.isfinite(np.asarray(dist.data))
+        rows = np.concatenate([dist.row[keep].astype(np.int64), np.arange(n)])
+        cols = np.concatenate([dist.col[keep].astype(np.int64), np.arange(n)])
         order = np.lexsort((cols, rows))     # row-major, as a CSR matrix stores them
-        rows, cols, d = rows[order], cols[order], d[order]
-        depth = csgraph.dijkstra(travel, directed=False, indices=tree.root)
-        signed = depth[cols] - depth[rows]
-        up = 0.5 * (d - signed)
-        indptr = np.searchsorted(rows, np.arange(len(tree) + 1))
-        cache[key] = _Pairs(rows, cols, indptr, signed, up, d - up)
+        rows, cols = rows[order], cols[order]
+        if stretch.any():
+            way = csgraph.dijkstra(full, directed=False, limit=2 * window_mm)[rows, cols]
+        else:
+            way = np.concatenate([np.asarray(dist.data)[keep], np.zeros(n)])[order]
+        signed = []
+        for graph in (full, short):
+            depth = csgraph.dijkstra(graph, directed=False, indices=tree.root)
+            signed.append(depth[cols] - depth[rows])
+        up = 0.5 * (way - signed[0])     # inf where the centerline way is past the limit
+        down = np.where(np.isfinite(way), way - up, np.inf)
+        indptr = np.searchsorted(rows, np.arange(n + 1))
+        cache[key] = _Pairs(rows, cols, indptr, signed[0], signed[1], up, down)
     return cache[key]
 
 
@@ -215,7 +213,7 @@ class TipFilter:
     def __init__(self, tree: VesselTree, params: FilterParams = FilterParams(),
                  lifting: LiftingParams = _LIFTING):
         self.tree, self.params, self.lifting = tree, params, lifting
-        self._pairs = _pairs(tree, params.window_mm, params.ostium_travel)
+        self._pairs = _pairs(tree, params.window_mm, params.entry_ratio)
         # Each node's neighbour for the vessel's direction: its parent (the root: a child).
         par = np.asarray(tree.parents)
         kids = np.flatnonzero(par == int(tree.root))
@@ -231,7 +229,17 @@ class TipFilter:
         p, q = self.params, self._pairs
         c = float(translate_mm)
         sigma = max(p.motion_sigma * abs(c), p.motion_sigma_min_mm)
-        w = np.exp(-0.5 * ((q.signed_mm[pick] - p.gain * c) / sigma) ** 2)
+        x = p.gain * c
+        lo = q.signed_mm[pick]
+        w = np.exp(-0.5 * ((lo - x) / sigma) ** 2)
+        # Only a push can take the short way across an entry stretch: without one the wire
+        # stays where it is, and a pull-back retraces the way it came.
+        hi = q.short_mm[pick] if c > 0 else lo
+        wide = np.flatnonzero(np.abs(hi - lo) > 1e-3 * sigma)
+        if len(wide):   # the density averaged over the interval, in the same units
+            a, b = np.minimum(lo[wide], hi[wide]), np.maximum(lo[wide], hi[wide])
+            w[wide] = (math.sqrt(2 * math.pi) * sigma / (b - a)
+                       * (ndtr((b - x) / sigma) - ndtr((a - x) / sigma)))
         if c > 0:
             w[q.up_mm[pick] > p.back_slack_mm] = 0.0
         elif c < 0:
