@@ -110,7 +110,11 @@ class FilterParams:
     seeds 0-7 and 0-5): the 3D tip error within the local radius in 91.2 % (vp3d) and
     93.6 % (vp3d-plus) of frames, against 88.8 % and 91.2 % without; 0.5 and 0.85 gave the
     same. With no width test (every branch), the arch's pieces in the skeletonized map
-    (branches as wide as the arch) became stretches, and task 2 fell from 91 % to 83 %."""
+    (branches as wide as the arch) became stretches, and task 2 fell from 91 % to 83 %. On
+    the physics benchmark (seeds 0-19) vp3d and vp3d-plus reached 100 and 100 of 100 (99 and
+    98 without); vp3d-plus's task 4 took 21.4 mean loops against 16.8 (an extra retry cycle
+    in 7 of 20 episodes); the kinematic world, whose tip slides along the centerline across
+    every stretch, loses its task 4 (the README's *Reproducing Table I*)."""
 
     window_mm: float = 30.0
     gain: float = 1.0
@@ -194,7 +198,8 @@ def _pairs(tree: VesselTree, window_mm: float, entry_ratio: float) -> _Pairs:
             depth = csgraph.dijkstra(graph, directed=False, indices=tree.root)
             signed.append(depth[cols] - depth[rows])
         up = 0.5 * (way - signed[0])     # inf where the centerline way is past the limit
-        down = np.where(np.isfinite(way), way - up, np.inf)
+        with np.errstate(invalid="ignore"):     # inf - inf past the limit, replaced by inf
+            down = np.where(np.isfinite(way), way - up, np.inf)
         indptr = np.searchsorted(rows, np.arange(n + 1))
         cache[key] = _Pairs(rows, cols, indptr, signed[0], signed[1], up, down)
     return cache[key]
