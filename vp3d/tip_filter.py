@@ -12,14 +12,15 @@ instead and updates it each loop with two things the pilot knows:
   density around ``gain * translate_mm``; an advance cannot go back toward the entry by more
   than ``back_slack_mm`` (a buckling wire, a J tip that flips), a retraction cannot go into
   another branch by more than ``retract_slack_mm`` (it retraces the way it came: both read on
-  centerline length). Depth is the wire's travel along the tree: centerline length, except on
-  a narrow side branch's entry stretch (:func:`vp3d.ostium.entry_stretch`: its first nodes,
-  inside the lumen of the vessel it leaves, between that vessel's axis and its wall). A wire
-  at the wall enters the ostium without travelling along that stretch, one on the axis
-  travels all of it, so the travel across it is anywhere between none and its length: where
-  a pair's way crosses such a stretch, ``s`` spans an interval and the pair's score is the
-  normal density averaged over it (uniformly: a branch keeps its share of the belief per mm
-  of travel, spread over more of its nodes);
+  centerline length). Depth is the wire's travel along the tree: centerline length, except
+  where a push crosses a narrow side branch's entry stretch (:func:`vp3d.ostium.entry_stretch`:
+  its first nodes, inside the lumen of the vessel it leaves, between that vessel's axis and
+  its wall). A wire at the wall enters the ostium without travelling along that stretch, one
+  on the axis travels all of it, so a push's travel across it is anywhere between none and its
+  length: where a pair's way crosses such a stretch, ``s`` spans an interval and the pair's
+  score is the normal density averaged over it (uniformly: a branch keeps its share of the
+  belief per mm of travel, spread over more of its nodes). A still wire stays where it is and
+  a pull-back retraces the way it came: both keep the centerline length;
 * **appearance** (update): the tracked 2D tip lies inside the projected tube of the node that
   holds it, uniformly across the tube's width, so the likelihood is ``1 / r_px`` inside (a
   narrow vessel explains a tip better than a wide one that also covers it: Bayes, not a
