@@ -167,11 +167,32 @@ _PAIRS: weakref.WeakKeyDictionary[VesselTree, dict[tuple[float, float], _Pairs]]
     weakref.WeakKeyDictionary()
 
 
+def _window_pairs(short: sparse.csr_matrix, full: sparse.csr_matrix | None, window_mm: float,
+                  chunk: int = 256) -> tuple[NDArray[np.int64], NDArray[np.int64],
+                                             NDArray[np.float64]]:
+    """Every node pair (i, j) within ``window_mm`` on ``short`` (the diagonal included), in
+    row-major order, and the way between them on ``full`` (inf past twice the window; on
+    ``short`` itself when ``full`` is None). Dijkstra runs from ``chunk`` sources at a time,
+    so the memory is ``chunk`` rows of distances, not a dense N x N matrix."""
+    n = short.shape[0]
+    rows, cols, way = [], [], []
+    for start in range(0, n, chunk):
+        sources = np.arange(start, min(start + chunk, n))
+        d = csgraph.dijkstra(short, directed=False, indices=sources, limit=window_mm)
+        r, c = np.nonzero(np.isfinite(d))
+        if full is not None:
+            d = csgraph.dijkstra(full, directed=False, indices=sources, limit=2 * window_mm)
+        rows.append(sources[r])
+        cols.append(c.astype(np.int64))
+        way.append(d[r, c])
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(way)
+
+
 def _pairs(tree: VesselTree, window_mm: float, entry_ratio: float) -> _Pairs:
     """The pair table, cached per tree: pairs within ``window_mm`` of the shortest travel (the
     entry stretches crossed at no cost), their depth change with the stretches at no cost and
     at full length, and their way's centerline length up and down for the slack tests. Built
-    when a filter is made (two dense Dijkstra runs with a distance limit), not in a loop."""
+    when a filter is made, not in a loop."""
     cache = _PAIRS.setdefault(tree, {})
     key = (window_mm, entry_ratio)
     if key not in cache:
@@ -181,19 +202,7 @@ def _pairs(tree: VesselTree, window_mm: float, entry_ratio: float) -> _Pairs:
         stretch[:n - 1] = entry_stretch(tree, entry_ratio)[tree.edges[:n - 1, 1]]
         full = _edge_graph(tree, length)
         short = _edge_graph(tree, np.where(stretch, _MIN_EDGE_MM, length))
-        dist = sparse.coo_matrix(csgraph.dijkstra(short, directed=False, limit=window_mm)
-                                 + 0.0)
-        # dijkstra marks unreachable pairs inf and the diagonal 0; keep the finite ones
-        # (the diagonal included: coo drops explicit zeros only when told to).
-        keep = np.isfinite(np.asarray(dist.data))
-        rows = np.concatenate([dist.row[keep].astype(np.int64), np.arange(n)])
-        cols = np.concatenate([dist.col[keep].astype(np.int64), np.arange(n)])
-        order = np.lexsort((cols, rows))     # row-major, as a CSR matrix stores them
-        rows, cols = rows[order], cols[order]
-        if stretch.any():
-            way = csgraph.dijkstra(full, directed=False, limit=2 * window_mm)[rows, cols]
-        else:
-            way = np.concatenate([np.asarray(dist.data)[keep], np.zeros(n)])[order]
+        rows, cols, way = _window_pairs(short, full if stretch.any() else None, window_mm)
         signed = []
         for graph in (full, short):
             depth = csgraph.dijkstra(graph, directed=False, indices=tree.root)
