@@ -4,8 +4,8 @@ A centerline tree forks on the parent's axis, so a narrow side branch's first no
 the parent's lumen, between the parent's axis and its wall. A wire does not travel along that
 stretch the way it travels along a vessel: at the wall it enters the ostium at once, on the
 axis it crosses the lumen first. :func:`entry_stretch` finds those nodes; the lifting filter's
-motion model (:class:`vp3d.tip_filter.TipFilter`) counts anything between none and all of
-their length as the wire's travel.
+motion model (:class:`vp3d.tip_filter.TipFilter`) lets a push count anything between none and
+all of their length as the wire's travel.
 """
 
 from __future__ import annotations

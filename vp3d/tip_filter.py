@@ -107,15 +107,18 @@ class FilterParams:
     Without it, travel into a side branch from a wide vessel is overestimated by up to that
     vessel's radius and the belief lags behind a wire that entered one (task 5, the left
     subclavian's first loop after the arch: one 16 mm push moved the tip 30 mm along the
-    benchmark's map). Replayed on 69 recorded benchmark episodes (the pilot's own frames,
-    seeds 0-7 and 0-5): the 3D tip error within the local radius in 91.2 % (vp3d) and
-    93.6 % (vp3d-plus) of frames, against 88.8 % and 91.2 % without; 0.5 and 0.85 gave the
-    same. With no width test (every branch), the arch's pieces in the skeletonized map
-    (branches as wide as the arch) became stretches, and task 2 fell from 91 % to 83 %. On
-    the physics benchmark (seeds 0-19) vp3d and vp3d-plus reached 100 and 100 of 100 (99 and
-    98 without); vp3d-plus's task 4 took 21.4 mean loops against 16.8 (an extra retry cycle
-    in 7 of 20 episodes); the kinematic world, whose tip slides along the centerline across
-    every stretch, loses its task 4 (the README's *Reproducing Table I*)."""
+    benchmark's map). On the physics benchmark (seeds 0-19; ``python
+    experiments/estimate_eval.py results/bench/episodes.jsonl``) the estimate is within the
+    local radius of the true tip in 93.0 % (vp3d) and 92.7 % (vp3d-plus) of frames, against
+    88.9 % and 91.7 % without, and vp3d and vp3d-plus reached 100 and 100 of 100 (99 and 98
+    without); vp3d-plus's task 4 took 21.4 mean loops against 16.8 (an extra retry cycle in 7
+    of 20 episodes); the kinematic world, whose tip slides along the centerline across
+    every stretch, loses its task 4 (the README's *Reproducing Table I*). In throwaway
+    replays of 69 recorded episodes (not committed), widths 0.5 and 0.85 gave the same as
+    0.7; with no width test (every branch) the arch's pieces in the skeletonized map
+    (branches as wide as the arch) became stretches, and task 2's frames within the radius
+    fell from 91 % to 83 %; the same replays chose the interval over a fixed share of the
+    stretch."""
 
     window_mm: float = 30.0
     gain: float = 1.0
