@@ -1,4 +1,4 @@
-"""The five-task benchmark behind the README's "Reproducing Table I": every method, 20 trials per
+"""The five-task benchmark behind the README's Table I in physics: every method, 20 trials per
 task, on the default phantom, in the PyBullet simulator.
 
 A thin, typed front end to ``vp3d bench`` (the same code path): the config is saved next to the

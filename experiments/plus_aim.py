@@ -9,8 +9,8 @@ seeds given; prints mean ± population std of loops per task (and failures). The
   aims at every fork, also where the route's side lies along the viewing ray;
 * ``committed``: the shipped settings (``BendParams()``, ``PlusParams()``).
 
-``vp3d`` (Algorithm 1) runs too, as the reference. The README's table of seeds 100-109 came from
-these settings (its other rows from settings since removed):
+``vp3d`` (Algorithm 1) runs too, as the reference. The table of seeds 100-109 in
+``docs/results.md`` came from these settings (its other rows from settings since removed):
 
     .venv/bin/python experiments/plus_aim.py --seeds 100-109
 """
