@@ -226,6 +226,8 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                     "truth_branch": sim.branch_id, "constrained_branch": con.branch_id,
                     "naive_branch": nai.branch_id, "filter_branch": fil.branch_id,
                     "filter0_branch": fil0.branch_id,
+                    "filter_lumen_holds_tip": _branch_clearance_mm(tree, fil.branch_id,
+                                                                   sim.tip_mm) <= 0.0,
                     "filter0_err_r": float(np.linalg.norm(fil0.tip_mm - sim.tip_mm)) / radius,
                     "registered": res.converged,
                     "filter_err_r": float(np.linalg.norm(fil.tip_mm - sim.tip_mm)) / radius,
@@ -254,6 +256,38 @@ def _junction_r(tree, truth_node: int, node: int, tip_mm) -> tuple[float, float]
     r = float(tree.radii_mm[fork])
     along = tree.path_length_mm(tree.path(truth_node, node))
     return along / r, float(np.linalg.norm(np.asarray(tip_mm) - tree.points_mm[fork])) / r
+
+
+def _branch_clearance_mm(tree, branch: int, xyz_mm) -> float:
+    """How far ``xyz_mm`` lies outside the lumen of ``branch`` (its edges' tapered tubes, the
+    one from its fork included, as :meth:`~vp3d.tree.VesselTree.containing_node` reads them);
+    negative inside."""
+    q = np.asarray(xyz_mm, float)
+    nodes = tree.branch_nodes(int(branch))
+    nodes = nodes[tree.parents[nodes] >= 0]
+    if len(nodes) == 0:
+        return float("inf")
+    pa, pb = tree.points_mm[tree.parents[nodes]], tree.points_mm[nodes]
+    ra, rb = tree.radii_mm[tree.parents[nodes]], tree.radii_mm[nodes]
+    seg = pb - pa
+    t = np.clip(((q - pa) * seg).sum(1) / np.maximum((seg * seg).sum(1), 1e-12), 0.0, 1.0)
+    dist = np.linalg.norm(q - (pa + t[:, None] * seg), axis=1)
+    return float((dist - (ra * (1 - t) + rb * t)).min())
+
+
+def _one_frame_lags(frames: list[dict]) -> int:
+    """Wrong-branch frames that lag a branch crossing by one frame: the true tip has just
+    entered a new branch, the filter still names the one it left, and the next frame is
+    right."""
+    n = 0
+    for a, b, c in zip(frames, frames[1:], frames[2:]):
+        if (a["task"] == b["task"] == c["task"] and b["k"] == a["k"] + 1
+                and c["k"] == b["k"] + 1 and b["filter_branch"] != b["truth_branch"]
+                and b["truth_branch"] != a["truth_branch"]
+                and b["filter_branch"] == a["truth_branch"]
+                and c["filter_branch"] == c["truth_branch"]):
+            n += 1
+    return n
 
 
 def _rate(x) -> str:
@@ -398,6 +432,13 @@ def main() -> None:
                 f"{col(frames, 'filter_err_r')[off].max():.2f}")
             add("filter's wrong-branch frames with the true tip within one fork radius of "
                 "their fork (the branches' shared lumen)", f"{(jr[:, 1] <= 1.0).sum()}")
+            holds = np.array([f["filter_lumen_holds_tip"] for f in frames])[off]
+            add("filter's wrong-branch frames whose lifted branch's lumen holds the true tip "
+                "too (both labels are inside: the judge's rule takes the deeper tube)",
+                f"{holds.sum()}")
+            add("filter's wrong-branch frames one frame behind a branch crossing (the tip has "
+                "just entered a new branch, the filter names the one it left, the next frame "
+                "is right)", f"{_one_frame_lags(frames)}")
         tasks = np.array([f["task"] for f in frames])
         add("correct branch, filter, per task (tasks in order)",
             " / ".join(f"{(fb == tb)[tasks == t].sum()} of {(tasks == t).sum()}"
