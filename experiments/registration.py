@@ -226,8 +226,8 @@ def lifting_runs(cfg: Config) -> tuple[list[dict], dict[str, list[float]]]:
                     "truth_branch": sim.branch_id, "constrained_branch": con.branch_id,
                     "naive_branch": nai.branch_id, "filter_branch": fil.branch_id,
                     "filter0_branch": fil0.branch_id,
-                    "filter_lumen_holds_tip": _branch_clearance_mm(tree, fil.branch_id,
-                                                                   sim.tip_mm) <= 0.0,
+                    "filter_lumen_holds_tip": bool(
+                        tree.branch_clearance_mm(sim.tip_mm, fil.branch_id)[0] <= 0.0),
                     "filter0_err_r": float(np.linalg.norm(fil0.tip_mm - sim.tip_mm)) / radius,
                     "registered": res.converged,
                     "filter_err_r": float(np.linalg.norm(fil.tip_mm - sim.tip_mm)) / radius,
@@ -256,23 +256,6 @@ def _junction_r(tree, truth_node: int, node: int, tip_mm) -> tuple[float, float]
     r = float(tree.radii_mm[fork])
     along = tree.path_length_mm(tree.path(truth_node, node))
     return along / r, float(np.linalg.norm(np.asarray(tip_mm) - tree.points_mm[fork])) / r
-
-
-def _branch_clearance_mm(tree, branch: int, xyz_mm) -> float:
-    """How far ``xyz_mm`` lies outside the lumen of ``branch`` (its edges' tapered tubes, the
-    one from its fork included, as :meth:`~vp3d.tree.VesselTree.containing_node` reads them);
-    negative inside."""
-    q = np.asarray(xyz_mm, float)
-    nodes = tree.branch_nodes(int(branch))
-    nodes = nodes[tree.parents[nodes] >= 0]
-    if len(nodes) == 0:
-        return float("inf")
-    pa, pb = tree.points_mm[tree.parents[nodes]], tree.points_mm[nodes]
-    ra, rb = tree.radii_mm[tree.parents[nodes]], tree.radii_mm[nodes]
-    seg = pb - pa
-    t = np.clip(((q - pa) * seg).sum(1) / np.maximum((seg * seg).sum(1), 1e-12), 0.0, 1.0)
-    dist = np.linalg.norm(q - (pa + t[:, None] * seg), axis=1)
-    return float((dist - (ra * (1 - t) + rb * t)).min())
 
 
 def _one_frame_lags(frames: list[dict]) -> int:

@@ -613,6 +613,32 @@ def test_lumen_branch_ids_give_a_side_branch_ostium_to_the_parent() -> None:
     assert np.array_equal(lumen[others], ids[others])
 
 
+def test_branch_clearance_on_the_ostium_and_against_the_whole_lumen() -> None:
+    # The tree of the test above: at the ostium a point is inside both the trunk's and the side
+    # branch's lumen; far up the side branch only inside its own.
+    trunk = np.array([[0.0, 0.0, z] for z in range(0, 101)])
+    side = np.array([[0.0, y, 50.0] for y in range(1, 21)])
+    par = np.concatenate([[-1], np.arange(100), [50], 101 + np.arange(19)])
+    radii = np.concatenate([np.full(101, 5.0), np.full(20, 2.5)])
+    tree = VesselTree.from_arrays(np.concatenate([trunk, side]), par, radii)
+    ids = tree.branch_ids
+    b_side, b_above, b_below = ids[101], ids[60], ids[40]
+    ostium, deep = np.array([0.0, 3.5, 50.0]), np.array([0.0, 15.0, 50.0])
+    assert tree.branch_clearance_mm(ostium, b_side)[0] == pytest.approx(-2.5)
+    assert tree.branch_clearance_mm(ostium, b_above)[0] == pytest.approx(-1.5)
+    assert tree.branch_clearance_mm(deep, b_side)[0] == pytest.approx(-2.5)
+    assert tree.branch_clearance_mm(deep, b_below)[0] == pytest.approx(10.0)
+    # The whole lumen is the union of the branches' lumens.
+    rng = np.random.default_rng(3)
+    q = rng.uniform([-8, -8, 30], [8, 25, 70], (200, 3))
+    per_branch = np.stack([tree.branch_clearance_mm(q, b) for b in range(tree.n_branches)])
+    np.testing.assert_allclose(per_branch.min(0), tree.lumen_clearance_mm(q))
+    held = ids[tree.containing_node(q)]
+    np.testing.assert_allclose(per_branch[held, np.arange(len(q))], tree.lumen_clearance_mm(q))
+    with pytest.raises(IndexError):
+        tree.branch_clearance_mm(ostium, tree.n_branches)
+
+
 def test_branches_when_the_root_bifurcates() -> None:
     #  3 - 2 - 1 - 0(root) - 4 - 5, and 5 forks into 6 and 7; labels out of depth order.
     pts = np.array([[-3, 0, 0], [-2, 0, 0], [-1, 0, 0], [0, 0, 0], [1, 0, 0], [2, 0, 0],

@@ -446,15 +446,33 @@ class VesselTree:
         node = np.empty(len(q), np.int64)
         for i, nodes in enumerate(self._kdtree.query_ball_point(q, reach)):
             edges = np.unique(np.concatenate([by_node[n] for n in nodes]))
-            pa, pb = self._points[ea[edges]], self._points[eb[edges]]
-            seg = pb - pa
-            len2 = np.maximum((seg * seg).sum(-1), 1e-12)
-            t = np.clip(((q[i] - pa) * seg).sum(-1) / len2, 0.0, 1.0)
-            dist = np.linalg.norm(q[i] - (pa + t[:, None] * seg), axis=-1)
-            c = dist - (self._radii[ea[edges]] * (1 - t) + self._radii[eb[edges]] * t)
+            c = self._edge_clearance(q[i], edges)
             best = int(np.argmin(c))
             clearance[i], node[i] = c[best], eb[edges[best]]
         return clearance, node
+
+    def _edge_clearance(self, point: FloatArray, edges: IntArray) -> FloatArray:
+        """Signed distance of one point to each of ``edges``' tapered tubes (mm)."""
+        ea, eb, _ = self._edge_geometry
+        pa, pb = self._points[ea[edges]], self._points[eb[edges]]
+        seg = pb - pa
+        len2 = np.maximum((seg * seg).sum(-1), 1e-12)
+        t = np.clip(((point - pa) * seg).sum(-1) / len2, 0.0, 1.0)
+        dist = np.linalg.norm(point - (pa + t[:, None] * seg), axis=-1)
+        return dist - (self._radii[ea[edges]] * (1 - t) + self._radii[eb[edges]] * t)
+
+    def branch_clearance_mm(self, xyz_mm: ArrayLike, branch: int) -> FloatArray:
+        """Signed distance of points to one branch's lumen (negative inside), in mm: the
+        tubes of the edges whose child node is on ``branch``, the edge from its fork included,
+        the tubes for which :meth:`containing_node` names that branch. (M,)"""
+        branch = int(branch)
+        if not 0 <= branch < self.n_branches:
+            raise IndexError(f"branch={branch} outside [0, {self.n_branches - 1}]")
+        q = np.asarray(xyz_mm, dtype=np.float64).reshape(-1, 3)
+        edges = np.flatnonzero(self.branch_ids[self._edge_geometry[1]] == branch)
+        if len(edges) == 0:   # the root's branch of a one-node tree
+            return np.linalg.norm(q - self._points[0], axis=1) - self._radii[0]
+        return np.array([self._edge_clearance(p, edges).min() for p in q])
 
     @cached_property
     def _edges_by_node(self) -> list[IntArray]:
