@@ -111,8 +111,9 @@ class FilterParams:
     experiments/estimate_eval.py results/bench/episodes.jsonl``) the estimate is within the
     local radius of the true tip in 93.0 % (vp3d) and 92.7 % (vp3d-plus) of frames, against
     88.9 % and 91.7 % without, and vp3d and vp3d-plus reached 100 and 100 of 100 (99 and 98
-    without); vp3d-plus's task 4 took 21.4 mean loops against 16.8 (an extra retry cycle in 7
-    of 20 episodes); the kinematic world, whose tip slides along the centerline across
+    without); vp3d-plus's task 4 took 21.4 mean loops against 16.8 (in 6 of 20 episodes the
+    wire goes on up the aorta past the mesenteric's ostium 4 times instead of 2, the estimate
+    following it each time); the kinematic world, whose tip slides along the centerline across
     every stretch, loses its task 4 (``docs/results.md``, *Kinematic fake world*). In throwaway
     replays of 69 recorded episodes (not committed), widths 0.5 and 0.85 gave the same as
     0.7; with no width test (every branch) the arch's pieces in the skeletonized map
