@@ -247,6 +247,51 @@ def test_the_point_to_line_last_width_slides_less_than_the_kernel_sum(setup):
     assert np.max(err[True]) < 1.5
 
 
+def _near_case(setup, seed: int):
+    """A case whose start (the calibration) is within a pixel or two of the truth, among 30 %
+    clutter: every projected point is close to some 2D point."""
+    P, par, phantom = setup
+    return make_case(P, par, phantom.camera(phantom.task(1).view), np.random.default_rng(seed),
+                     max_mm=0.5, max_deg=0.3)
+
+
+def test_every_cold_start_searches(setup, monkeypatch):
+    # The largest residual is a poor gauge of how far off a start is among clutter (a start
+    # 15 px off can have every point within 12 px of a 2D point), so the search runs on every
+    # cold start, however small that residual.
+    from vp3d.registration.solver import Solver
+
+    P, par, _ = setup
+    case = _near_case(setup, 2)
+    calls = []
+    search = Solver.global_start
+    monkeypatch.setattr(Solver, "global_start",
+                        lambda self, T, lam1: calls.append(1) or search(self, T, lam1))
+    res = register(P, par, case.points_px, case.camera, nonrigid=False)
+    assert calls == [1]
+    assert curve_distance_px(case.camera, P, par, res.transform, np.zeros_like(P), case) < 0.5
+
+
+def test_the_search_never_discards_the_start(setup, monkeypatch):
+    # Every candidate the search returns is 40 px off; the start, within a pixel or two of the
+    # truth, is solved too and wins on the two-sided score.
+    from vp3d.registration.solver import Solver
+
+    P, par, _ = setup
+    case = _near_case(setup, 3)
+
+    def wrong_candidates(self, T, lam1):
+        shift = se3.from_rt(np.eye(3), self.RA.T @ np.array([12.0, -12.0, 0.0]))
+        self.candidates = [shift @ T, shift @ shift @ T, se3.inverse(shift) @ T]
+        return self.candidates[0], 0
+
+    monkeypatch.setattr(Solver, "global_start", wrong_candidates)
+    res = register(P, par, case.points_px, case.camera, nonrigid=False,
+                   params=RegistrationParams(search_min_px=0.0))
+    assert reprojection_error_px(case.camera, P, res.transform, np.zeros_like(P), case) < 1.0
+    assert res.converged
+
+
 def test_new_parameters_are_checked():
     for field, value in (("line_ratio", 1.5), ("line_ratio", 0.0), ("final_starts", 0),
                          ("final_tol_px", -1.0)):

@@ -53,20 +53,23 @@ class RegistrationParams:
 
     Cold start: E_init weighs ``cold_init_scale`` λ1 (the calibration is a weak prior; the
     anchor of a warm start, the previous frame, is a strong one). When the first ℓ is at least
-    ``search_min_px``: rotation hypotheses about the camera axes (out-of-plane ±
-    ``search_rot_deg``, in-plane ± ``search_inplane_deg``) each with its best image shift
-    (FFT, up to ``search_px`` on a ``search_cell_px`` grid, blur ``search_sigma_px``); ranked
-    by the two-sided score (fraction of 2D points within ``rank_tol_px`` of a projected node
-    plus fraction of projected nodes within it of a 2D point); the first ``n_starts`` (more,
-    up to ``max_starts``, while the best scores below ``accept_score``) refined to
-    ``select_sigma_px`` and ranked again by the two-sided score at ``select_tol_px``; the
-    first ``final_starts`` solved to the end (rigid, then non-rigid when asked) and the one
-    with the best two-sided score at ``final_tol_px`` kept (``search_px = 0`` turns the
-    search off). A warm start whose residual exceeds
-    ``warm_shift_px`` at its ``warm_shift_percentile`` (the median by default: a motion moves
-    most points, while merged or missing vessels put outliers in the tail) first takes one FFT
-    shift; one whose median residual exceeds
-    ``cold_residual_px`` is treated as a cold start (from ``init``).
+    ``search_min_px`` (0, the default: every cold start; the largest residual is a poor gauge of
+    how far off a start is, because clutter lies near every projected point: in one trial of
+    ``experiments/registration.py`` a start 15 px off had every point within 12 px of a 2D
+    point): rotation hypotheses about the camera axes (out-of-plane ± ``search_rot_deg``,
+    in-plane ± ``search_inplane_deg``) each with its best image shift (FFT, up to ``search_px``
+    on a ``search_cell_px`` grid, blur ``search_sigma_px``); ranked by the two-sided score
+    (fraction of 2D points within ``rank_tol_px`` of a projected node plus fraction of projected
+    nodes within it of a 2D point); the first ``n_starts`` (more, up to ``max_starts``, while
+    the best scores below ``accept_score``) refined to ``select_sigma_px`` and ranked again by
+    the two-sided score at ``select_tol_px``; the first ``final_starts`` solved to the end
+    (rigid, then non-rigid when asked), and the start itself too, from its own first ℓ (the
+    search adds candidates and never discards the start, which is often right already); the one
+    with the best two-sided score at ``final_tol_px`` is kept (``search_px = 0`` turns the
+    search off). A warm start whose residual exceeds ``warm_shift_px`` at its
+    ``warm_shift_percentile`` (the median by default: a motion moves most points, while merged
+    or missing vessels put outliers in the tail) first takes one FFT shift; one whose median
+    residual exceeds ``cold_residual_px`` is treated as a cold start (from ``init``).
 
     Divergence: a projected data node in view is an inlier when a 2D point lies within
     ``inlier_px``; ``converged=False`` when fewer than ``min_inlier_ratio`` of them are
@@ -110,7 +113,7 @@ class RegistrationParams:
     lm_damping: float = 1e-4
     cold_init_scale: float = 0.01
     search_px: float = 96.0
-    search_min_px: float = 12.0
+    search_min_px: float = 0.0
     search_sigma_px: float = 8.0
     search_cell_px: float = 4.0
     search_rot_deg: float = 8.0

@@ -36,9 +36,11 @@ spacing), only those in view, and the 2D points merged on a grid of about ℓ/2 
 wide; Δ(i) comes from one grid query per iteration (the per-point sums are compiled,
 :mod:`vp3d.registration.kernels`). A cold start first scores rotation
 hypotheses x all image shifts by FFT (:mod:`vp3d.registration.search`), refines the best
-few to ``select_sigma_px``, solves the best ``final_starts`` of those to the end and keeps the
-one with the best two-sided score at ``final_tol_px`` (at 4 px most wrong poses tie with the
-right one); a warm start after a large motion takes one FFT shift. The solver is
+few to ``select_sigma_px``, solves the best ``final_starts`` of those and the start itself to
+the end, and keeps the one with the best two-sided score at ``final_tol_px`` (at 4 px most
+wrong poses tie with the right one). Every cold start searches: clutter near every projected
+point makes the largest residual a poor gauge of how far off a start is. A warm start after a
+large motion takes one FFT shift. The solver is
 :mod:`vp3d.registration.solver`.
 """
 
@@ -109,7 +111,8 @@ def register(points_mm: ArrayLike, parents: ArrayLike, points_px: ArrayLike, cam
     ``camera``.
 
     ``init`` (4, 4): the starting pose. None is a cold start from the calibration (identity):
-    global search, kernel from the largest residual, E_init weighted ``cold_init_scale`` λ1.
+    global search (its candidates and the start itself solved to the end, the best two-sided
+    score kept), kernel from the largest residual, E_init weighted ``cold_init_scale`` λ1.
     A given ``init`` (the previous frame's ``transform``) is a warm start: no search, the kernel
     starts at the ``warm_percentile`` residual, E_init weighs λ1; unless the median residual
     there exceeds ``cold_residual_px``, when it is treated as a cold start from ``init``.
@@ -145,9 +148,10 @@ def register(points_mm: ArrayLike, parents: ArrayLike, points_px: ArrayLike, cam
                               prm.sigma_max_px))
     lam1 = prm.lambda_init * (prm.cold_init_scale if cold else 1.0)
     iters = 0
+    found: list[tuple[Arr, float]] = []
     if cold and prm.search_px > 0 and sigma >= prm.search_min_px:
-        T, iters = s.global_start(T, lam1)
-        sigma = min(prm.select_sigma_px, sigma)
+        _, iters = s.global_start(T, lam1)
+        found = [(Tc, min(prm.select_sigma_px, sigma)) for Tc in s.candidates[:prm.final_starts]]
     elif not cold and prm.search_px > 0 and float(
             np.percentile(d0, prm.warm_shift_percentile)) > prm.warm_shift_px:
         # A warm frame after a larger motion (breathing) moves most points, not just the
@@ -161,9 +165,11 @@ def register(points_mm: ArrayLike, parents: ArrayLike, points_px: ArrayLike, cam
                                   prm.sigma_max_px))
         else:
             T = T0_warm
-    starts = s.candidates[:prm.final_starts] if cold and s.candidates else [T]
+    # The search's candidates, then the start itself (from its own width): the search adds
+    # poses to try and never discards the start.
+    starts = found + [(T, sigma)]
     best = None
-    for Ts in starts:
+    for Ts, sigma in starts:
         T_anchor = Ts if cold else None
         s.act = None
         Tr, dc, it, sig, done = s.anneal(Ts, None, sigma, prm.sigma_min_px, lam1,
