@@ -596,15 +596,21 @@ def test_branches_on_a_y() -> None:
     assert "3 branches" in repr(tree) and "1 bifurcations" in repr(tree)
 
 
-def test_lumen_branch_ids_give_a_side_branch_ostium_to_the_parent() -> None:
-    # A trunk of radius 5 up z to a fork at z = 50, going on up (A); a side branch B of radius
-    # 2.5 leaves along +y: its nodes at y = 1, 2 lie deeper inside the trunk's tube (clearance
-    # -4, -3) than inside their own (-2.5), the rest are B's own (y = 3: -2 against -2.5).
+def _trunk_with_side_branch() -> VesselTree:
+    """A trunk of radius 5 up z (nodes 0-100) with a side branch of radius 2.5 leaving its
+    node 50 along +y (nodes 101-120)."""
     trunk = np.array([[0.0, 0.0, z] for z in range(0, 101)])
     side = np.array([[0.0, y, 50.0] for y in range(1, 21)])
     par = np.concatenate([[-1], np.arange(100), [50], 101 + np.arange(19)])
     radii = np.concatenate([np.full(101, 5.0), np.full(20, 2.5)])
-    tree = VesselTree.from_arrays(np.concatenate([trunk, side]), par, radii)
+    return VesselTree.from_arrays(np.concatenate([trunk, side]), par, radii)
+
+
+def test_lumen_branch_ids_give_a_side_branch_ostium_to_the_parent() -> None:
+    # A trunk of radius 5 up z to a fork at z = 50, going on up (A); a side branch B of radius
+    # 2.5 leaves along +y: its nodes at y = 1, 2 lie deeper inside the trunk's tube (clearance
+    # -4, -3) than inside their own (-2.5), the rest are B's own (y = 3: -2 against -2.5).
+    tree = _trunk_with_side_branch()
     ids, lumen = tree.branch_ids, tree.lumen_branch_ids
     b = ids[101]
     assert lumen[101] != b and lumen[102] != b
@@ -616,11 +622,7 @@ def test_lumen_branch_ids_give_a_side_branch_ostium_to_the_parent() -> None:
 def test_branch_clearance_on_the_ostium_and_against_the_whole_lumen() -> None:
     # The tree of the test above: at the ostium a point is inside both the trunk's and the side
     # branch's lumen; far up the side branch only inside its own.
-    trunk = np.array([[0.0, 0.0, z] for z in range(0, 101)])
-    side = np.array([[0.0, y, 50.0] for y in range(1, 21)])
-    par = np.concatenate([[-1], np.arange(100), [50], 101 + np.arange(19)])
-    radii = np.concatenate([np.full(101, 5.0), np.full(20, 2.5)])
-    tree = VesselTree.from_arrays(np.concatenate([trunk, side]), par, radii)
+    tree = _trunk_with_side_branch()
     ids = tree.branch_ids
     b_side, b_above, b_below = ids[101], ids[60], ids[40]
     ostium, deep = np.array([0.0, 3.5, 50.0]), np.array([0.0, 15.0, 50.0])
