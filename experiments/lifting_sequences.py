@@ -20,7 +20,8 @@ from vp3d.tip_filter import FilterParams, TipFilter
 def lifting_runs(seed: int, commands: int) -> tuple[list[dict], dict[str, list[float]]]:
     """Oracle-driven simulator runs; every frame registered twice from the previous frame's
     result (a rigid chain, whose result the lifting uses, and a non-rigid chain, timed), the
-    rendered tip lifted constrained and naive."""
+    rendered tip lifted by the filter (with and without the entry stretch), constrained and
+    naive. Returns one dict per frame with a tip in view, and the timings."""
     from vp3d.sim import MotionParams, SimulationError, Simulator
     from vp3d.sim.oracle import Oracle, bring_into_view
 

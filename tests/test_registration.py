@@ -282,8 +282,7 @@ def test_the_search_never_discards_the_start(setup, monkeypatch):
 
     def wrong_candidates(self, T, lam1):
         shift = se3.from_rt(np.eye(3), self.RA.T @ np.array([12.0, -12.0, 0.0]))
-        self.candidates = [shift @ T, shift @ shift @ T, se3.inverse(shift) @ T]
-        return self.candidates[0], 0
+        return [shift @ T, shift @ shift @ T, se3.inverse(shift) @ T], 0
 
     monkeypatch.setattr(Solver, "global_start", wrong_candidates)
     res = register(P, par, case.points_px, case.camera, nonrigid=False,

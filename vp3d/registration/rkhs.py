@@ -150,8 +150,8 @@ def register(points_mm: ArrayLike, parents: ArrayLike, points_px: ArrayLike, cam
     iters = 0
     found: list[tuple[Arr, float]] = []
     if cold and prm.search_px > 0 and sigma >= prm.search_min_px:
-        _, iters = s.global_start(T, lam1)
-        found = [(Tc, min(prm.select_sigma_px, sigma)) for Tc in s.candidates[:prm.final_starts]]
+        poses, iters = s.global_start(T, lam1)
+        found = [(Tc, min(prm.select_sigma_px, sigma)) for Tc in poses[:prm.final_starts]]
     elif not cold and prm.search_px > 0 and float(
             np.percentile(d0, prm.warm_shift_percentile)) > prm.warm_shift_px:
         # A warm frame after a larger motion (breathing) moves most points, not just the

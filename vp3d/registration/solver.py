@@ -88,7 +88,6 @@ class Solver:
         self.raw_tree = cKDTree(q) if len(q) else None
         self.Bd: Arr | None = None      # (n_data, n_active) interpolation, once non-rigid
         self.act: NDArray[np.int64] | None = None
-        self.candidates: list[Arr] = []   # the global start's refined poses, best first
 
     def cam_points(self, T: Arr, rd: Arr) -> tuple[Arr, Arr]:
         z = (self.pd + rd) @ T[:3, :3].T + T[:3, 3]
@@ -110,9 +109,10 @@ class Solver:
     def rd(self, dc: Arr | None) -> Arr:
         return self.rd0 if dc is None else self.rd0 + self.Bd @ dc
 
-    def global_start(self, T: Arr, lam1: float) -> tuple[Arr, int]:
+    def global_start(self, T: Arr, lam1: float) -> tuple[list[Arr], int]:
         """Rotation hypotheses x FFT shifts; the best ``n_starts`` refined to
-        ``select_sigma_px``; the pose with the largest kernel sum there."""
+        ``select_sigma_px``. Returns the refined poses, best two-sided score first, and the
+        iterations spent."""
         prm = self.prm
         search = ShiftSearch(self.q, self.w, self.size, prm.search_px, prm.search_sigma_px,
                              prm.search_cell_px)
@@ -148,8 +148,7 @@ class Solver:
             refined.append((sc, k, Tr))
             best_score = max(best_score, sc)
         refined.sort(key=lambda x: (-x[0], x[1]))
-        self.candidates = [Tr for _, _, Tr in refined]
-        return (self.candidates[0] if refined else T), total
+        return [Tr for _, _, Tr in refined], total
 
     def displacements(self, dc: Arr | None) -> Arr:
         """The displacements (N, 3) of every node: ``r0`` plus the active control points'."""
